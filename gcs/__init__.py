@@ -1,0 +1,1 @@
+"""The ground station: links, vehicle registry, formation law, manager, recorder, replay."""

@@ -1,0 +1,970 @@
+"""Read and validate a mission file (YAML) into a :class:`mission.model.Mission`.
+
+The whole file is checked once, before anything flies: every key is known,
+every value has the right type, unit range and allowed value, and the
+cross-checks hold (one leader, unique names and sysids, slots and start
+points far enough apart, a flyable leader profile, valid connection
+strings). Every problem found is reported, not only the first, as a
+:class:`MissionError` whose message names the file, the key and what is
+wrong::
+
+    mission/demo.yaml: vehicles[2].slot: slot (-1, 1, 0) of 'follower2' is 0.5 m from
+    the slot (-1, 0.5, 0) of 'follower1' (vehicles[1]), closer than formation.min_spacing 1 m
+
+The YAML gives angles in degrees (``leader.heading``, turn ``rate``); the
+returned dataclasses hold radians. Lists become tuples. The schema, key by
+key, is in ``mission/README.md``.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import os
+import re
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, NoReturn, TypeVar
+
+import yaml
+
+from mission.connection import ConnectionStringError, parse_connection
+from mission.geo import Geodetic
+from mission.model import (
+    END_ACTIONS,
+    FLAVOURS,
+    FRAMES,
+    ROLES,
+    SEGMENT_KINDS,
+    YAW_MODES,
+    Formation,
+    Gains,
+    Gcs,
+    Leader,
+    Mission,
+    Segment,
+    Vec3,
+    Vehicle,
+)
+
+__all__ = [
+    "LEADER_MODES",
+    "TURN_DIRECTIONS",
+    "MissionError",
+    "load_mission",
+    "parse_mission",
+]
+
+LEADER_MODES = ("scripted", "external")
+TURN_DIRECTIONS = ("right", "left")
+#: Key shown for problems with the file as a whole (unreadable, YAML syntax, not a mapping).
+FILE_KEY = "(file)"
+
+_TOP_KEYS = (
+    "name", "description", "reference", "duration", "end_action",
+    "vehicles", "formation", "leader", "gcs",
+)  # fmt: skip
+_REFERENCE_KEYS = ("lat", "lon", "alt")
+_VEHICLE_KEYS = (
+    "name", "sysid", "role", "slot", "start", "origin", "flavour", "frame", "connection",
+)  # fmt: skip
+_FORMATION_KEYS = (
+    "gains", "max_speed", "max_accel", "max_climb", "integrator_limit", "course",
+    "estimate_tau", "accel_feedforward", "lead_time", "yaw", "min_spacing",
+)  # fmt: skip
+_GAINS_KEYS = ("forward", "lateral", "vertical")
+_PI_KEYS = ("kp", "ki")
+_COURSE_KEYS = ("trust_speed", "freeze_speed")
+_LEADER_KEYS = ("mode", "heading", "segments")
+_SEGMENT_KEYS = {
+    "hold": ("type", "duration", "label"),
+    "constant": ("type", "duration", "velocity", "label"),
+    "accelerate": ("type", "duration", "forward", "right", "label"),
+    "turn": ("type", "duration", "rate", "radius", "direction", "label"),
+}
+_GCS_KEYS = ("links", "sysid", "rate", "telemetry_rate", "stale_timeout", "connect_timeout")
+
+#: Leader speeds below this are "stopped" for the profile checks, m/s.
+_STOPPED = 1e-6
+
+T = TypeVar("T")
+
+
+class MissionError(Exception):
+    """A mission file that cannot be flown.
+
+    ``path`` is the file as given (None for data not read from a file),
+    ``key`` the key path of the first problem (``vehicles[2].slot``,
+    ``formation.gains.forward.kp``, or ``(file)`` for the file as a whole) and
+    ``problem`` what is wrong with it. ``problems`` lists every (key, problem)
+    found, the first one included. ``str()`` is ``"{file}: {key}: {problem}"``,
+    one line per problem.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str] | None,
+        key: str,
+        problem: str,
+        problems: Sequence[tuple[str, str]] = (),
+    ) -> None:
+        self.path = path
+        self.key = key
+        self.problem = problem
+        self.problems: tuple[tuple[str, str], ...] = tuple(problems) or ((key, problem),)
+        super().__init__(path, key, problem, self.problems)
+
+    @property
+    def file(self) -> str:
+        """The file name as shown in the message."""
+        return os.fspath(self.path) if self.path is not None else "<mission data>"
+
+    def __str__(self) -> str:
+        return "\n".join(f"{self.file}: {key}: {problem}" for key, problem in self.problems)
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def load_mission(path: str | os.PathLike[str]) -> Mission:
+    """Read, parse and validate the mission file at ``path``.
+
+    Raises MissionError (key ``(file)``) when the file cannot be read or is
+    not valid YAML (with the line and column of the syntax error), and for
+    every problem :func:`parse_mission` finds. ``Mission.path`` is ``Path(path)``.
+    """
+    try:
+        text = Path(path).read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        _file_error(path, "file not found")
+    except IsADirectoryError:
+        _file_error(path, "is a directory, not a mission file")
+    except PermissionError:
+        _file_error(path, "cannot read the file: permission denied")
+    except UnicodeDecodeError as exc:
+        _file_error(path, f"not UTF-8 text (undecodable byte at offset {exc.start})")
+    except OSError as exc:
+        _file_error(path, f"cannot read the file: {exc.strerror or exc}")
+    try:
+        data = yaml.load(text, Loader=_StrictLoader)  # a SafeLoader subclass
+    except yaml.YAMLError as exc:
+        _file_error(path, _yaml_problem(exc))
+    except RecursionError:
+        _file_error(path, "YAML nested too deeply")
+    return parse_mission(data, path)
+
+
+def _file_error(path: str | os.PathLike[str], problem: str) -> NoReturn:
+    raise MissionError(path, FILE_KEY, problem) from None
+
+
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    """'YAML syntax error at line L, column C: problem (context)' from a PyYAML error."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None) or str(exc)
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    context = getattr(exc, "context", None)
+    context_mark = getattr(exc, "context_mark", None)
+    if context and context_mark is not None:
+        problem += f" ({context} at line {context_mark.line + 1})"
+    elif context:
+        problem += f" ({context})"
+    return f"YAML syntax error{where}: {problem}"
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """PyYAML's SafeLoader, but a key given twice in one mapping is an error.
+
+    (PyYAML silently keeps the last one, which would hide, e.g., a second
+    ``vehicles:`` list.) Keys brought in by a ``<<:`` merge may be overridden,
+    as YAML intends.
+    """
+
+
+def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode) -> dict[Any, Any]:
+    seen: dict[Any, int] = {}
+    for key_node, _ in node.value:
+        if key_node.tag == "tag:yaml.org,2002:merge":
+            continue
+        key = loader.construct_object(key_node, deep=True)
+        try:
+            first = seen.get(key)
+        except TypeError:  # unhashable key: construct_mapping reports it
+            continue
+        if first is not None:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r} (first given at line {first})",
+                key_node.start_mark,
+            )  # fmt: skip
+        seen[key] = key_node.start_mark.line + 1
+    return loader.construct_mapping(node, deep=True)
+
+
+_StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+# --------------------------------------------------------------------------- primitives
+
+
+class _Invalid(Exception):
+    """One problem with one value (internal: collected by _Errors)."""
+
+    def __init__(self, key: str, problem: str) -> None:
+        super().__init__(key, problem)
+        self.key = key
+        self.problem = problem
+
+
+class _Errors:
+    """Every problem found so far, in file order, and the key paths that failed."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[str, str]] = []
+        self._bad: set[str] = set()
+
+    def add(self, key: str, problem: str) -> None:
+        self.items.append((key, problem))
+        self._bad.add(key)
+
+    def failed(self, key: str) -> bool:
+        """True when ``key`` or anything under it had a problem."""
+        return any(b == key or b.startswith((key + ".", key + "[")) for b in self._bad)
+
+
+def _fmt(x: float) -> str:
+    """A number for a message: 1, 0.5, 1.25 (not 1.0, 0.50000001)."""
+    return f"{x:.6g}"
+
+
+def _fmt_vec(v: Sequence[float]) -> str:
+    return "(" + ", ".join(_fmt(x) for x in v) + ")"
+
+
+def _describe(value: object) -> str:
+    """What a wrong value is, for 'must be X, got ...'."""
+    if value is None:
+        return "nothing (null / an empty value)"
+    if isinstance(value, bool):
+        return f"the boolean {str(value).lower()}"
+    if isinstance(value, str):
+        shown = repr(value) if len(value) <= 60 else repr(value[:50]) + "..."
+        try:
+            float(value)
+        except ValueError:
+            return f"the string {shown}"
+        if re.fullmatch(r"\s*[-+]?\d+[eE][-+]?\d+\s*", value):
+            return f"the string {shown} (YAML reads 1e3 as text: write 1.0e3)"
+        return f"the string {shown} (remove the quotes to give a number)"
+    if isinstance(value, dict):
+        return "a mapping"
+    if isinstance(value, list | tuple):
+        return f"a list of {len(value)}"
+    if isinstance(value, float):
+        return _fmt(value)
+    if isinstance(value, int):
+        return str(value)
+    return f"a {type(value).__name__}"
+
+
+def _choices(options: Sequence[str]) -> str:
+    return ", ".join(options)
+
+
+def _number(value: object, key: str) -> float:
+    """A finite real number (YAML int or float, not a boolean), as float."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _Invalid(key, f"must be a number, got {_describe(value)}")
+    try:
+        f = float(value)
+    except OverflowError:
+        raise _Invalid(key, "must be a finite number, got a huge integer") from None
+    if not math.isfinite(f):
+        raise _Invalid(key, f"must be a finite number, got {_fmt(f)}")
+    return f
+
+
+def _num(
+    *,
+    gt: float | None = None,
+    ge: float | None = None,
+    lt: float | None = None,
+    le: float | None = None,
+    unit: str = "",
+) -> Callable[[object, str], float]:
+    """Converter: a finite number within the given bounds."""
+    bounds = [
+        f"{op} {_fmt(b)}"
+        for op, b in ((">", gt), (">=", ge), ("<", lt), ("<=", le))
+        if b is not None
+    ]
+    suffix = f" {unit}" if unit else ""
+
+    def conv(value: object, key: str) -> float:
+        f = _number(value, key)
+        if (
+            (gt is not None and not f > gt)
+            or (ge is not None and not f >= ge)
+            or (lt is not None and not f < lt)
+            or (le is not None and not f <= le)
+        ):
+            raise _Invalid(key, f"must be {' and '.join(bounds)}{suffix}, got {_fmt(f)}")
+        return f
+
+    return conv
+
+
+def _int(lo: int, hi: int) -> Callable[[object, str], int]:
+    """Converter: an integer (not a float, not a boolean) in lo..hi."""
+
+    def conv(value: object, key: str) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _Invalid(key, f"must be an integer {lo}..{hi}, got {_describe(value)}")
+        if not lo <= value <= hi:
+            shown = str(value) if abs(value) < 10**12 else "a huge integer"
+            raise _Invalid(key, f"must be an integer {lo}..{hi}, got {shown}")
+        return value
+
+    return conv
+
+
+def _text(value: object, key: str) -> str:
+    """A non-empty string."""
+    if not isinstance(value, str):
+        raise _Invalid(key, f"must be a string, got {_describe(value)}")
+    if not value.strip():
+        raise _Invalid(key, "must not be empty")
+    return value
+
+
+def _any_text(value: object, key: str) -> str:
+    """A string, possibly empty."""
+    if not isinstance(value, str):
+        raise _Invalid(key, f"must be a string, got {_describe(value)}")
+    return value
+
+
+def _choice(options: Sequence[str]) -> Callable[[object, str], str]:
+    """Converter: one of the allowed strings."""
+
+    def conv(value: object, key: str) -> str:
+        if not isinstance(value, str) or value not in options:
+            got = repr(value) if isinstance(value, str) else _describe(value)
+            raise _Invalid(key, f"must be one of {_choices(options)}; got {got}")
+        return value
+
+    return conv
+
+
+def _boolean(value: object, key: str) -> bool:
+    if not isinstance(value, bool):
+        raise _Invalid(key, f"must be true or false, got {_describe(value)}")
+    return value
+
+
+def _vector(names: Sequence[str], unit: str) -> Callable[[object, str], tuple[float, ...]]:
+    """Converter: a list of len(names) finite numbers, as a tuple of floats."""
+    form = "[" + ", ".join(names) + "]"
+
+    def conv(value: object, key: str) -> tuple[float, ...]:
+        if not isinstance(value, list | tuple) or len(value) != len(names):
+            raise _Invalid(key, f"must be a list {form} ({unit}), got {_describe(value)}")
+        return tuple(_number(x, f"{key}[{i}]") for i, x in enumerate(value))
+
+    return conv
+
+
+def _connection(value: object, key: str) -> str:
+    """A connection string, returned in canonical form."""
+    if not isinstance(value, str):
+        raise _Invalid(key, f"must be a connection string, got {_describe(value)}")
+    try:
+        return str(parse_connection(value))
+    except ConnectionStringError as exc:
+        raise _Invalid(key, str(exc)) from None
+
+
+class _Map:
+    """One YAML mapping being read: unknown and missing keys are reported on creation."""
+
+    def __init__(
+        self,
+        errs: _Errors,
+        data: dict[Any, Any],
+        prefix: str,
+        allowed: Sequence[str],
+        required: Sequence[str] = (),
+        *,
+        what: str = "",
+        missing_hint: dict[str, str] | None = None,
+    ) -> None:
+        self.errs = errs
+        self.data = data
+        self.prefix = prefix
+        for k in data:
+            if k in allowed:
+                continue
+            if not isinstance(k, str):
+                errs.add(
+                    self.key(str(k)),
+                    f"key {k!r} is not a string (in YAML, yes/no/on/off are booleans); "
+                    f"allowed keys{what}: {_choices(allowed)}",
+                )
+                continue
+            hint = difflib.get_close_matches(k, allowed, n=1)
+            errs.add(
+                self.key(k),
+                f"unknown key {k!r}{what}"
+                + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                + f"; allowed keys: {_choices(allowed)}",
+            )
+        for k in required:
+            if k not in data:
+                hint = (missing_hint or {}).get(k, "")
+                errs.add(self.key(k), "required key missing" + (f": {hint}" if hint else ""))
+
+    def key(self, name: str) -> str:
+        return f"{self.prefix}.{name}" if self.prefix else name
+
+    def has(self, name: str) -> bool:
+        return name in self.data
+
+    def read(self, name: str, conv: Callable[[object, str], T], default: T) -> T:
+        """The converted value of ``name``, or ``default`` when absent or wrong (recorded)."""
+        if name not in self.data:
+            return default
+        try:
+            return conv(self.data[name], self.key(name))
+        except _Invalid as exc:
+            self.errs.add(exc.key, exc.problem)
+            return default
+
+    def ok(self, name: str) -> bool:
+        """True when ``name`` is present and had no problem."""
+        return name in self.data and not self.errs.failed(self.key(name))
+
+    def sub(self, name: str, allowed: Sequence[str], required: Sequence[str] = ()) -> _Map | None:
+        """A nested mapping (null counts as empty), or None when absent or not a mapping."""
+        if name not in self.data:
+            return None
+        value = self.data[name]
+        if value is None:
+            value = {}
+        if not isinstance(value, dict):
+            self.errs.add(
+                self.key(name),
+                f"must be a mapping with keys {_choices(allowed)}, got {_describe(value)}",
+            )
+            return None
+        return _Map(self.errs, value, self.key(name), allowed, required)
+
+    def items(self, name: str, what: str) -> list[Any] | None:
+        """A list value, or None (recorded) when it is not a list."""
+        if name not in self.data:
+            return None
+        value = self.data[name]
+        if not isinstance(value, list):
+            self.errs.add(self.key(name), f"must be a list of {what}, got {_describe(value)}")
+            return None
+        return value
+
+
+# --------------------------------------------------------------------------- the mission
+
+
+def parse_mission(data: object, path: str | os.PathLike[str] | None = None) -> Mission:
+    """Validate already-loaded YAML data (dicts, lists, scalars) into a Mission.
+
+    ``path`` is only used in messages and as ``Mission.path``. Raises
+    MissionError listing every problem found.
+    """
+    errs = _Errors()
+    if not isinstance(data, dict):
+        problem = (
+            "the file is empty; a mission needs at least name and vehicles"
+            if data is None
+            else f"the top level must be a mapping (name: ..., vehicles: ...), "
+            f"got {_describe(data)}"
+        )
+        raise MissionError(path, FILE_KEY, problem)
+    top = _Map(
+        errs, data, "", _TOP_KEYS, ("name", "vehicles"),
+        missing_hint={"vehicles": "a mission lists its vehicles (at least the leader)"},
+    )  # fmt: skip
+    name = top.read("name", _text, "")
+    description = top.read("description", _any_text, "")
+    reference = _reference(top)
+    duration = top.read("duration", _num(gt=0, unit="s"), None)
+    end_action = top.read("end_action", _choice(END_ACTIONS), "hold")
+    formation = _formation(top)
+    vehicles = _vehicles(
+        top, None if errs.failed("formation.min_spacing") else formation.min_spacing
+    )
+    leader = _leader(top, None if errs.failed("formation.max_speed") else formation.max_speed)
+    gcs = _gcs(top)
+
+    # Cross-checks between sections.
+    if not errs.failed("gcs.sysid"):
+        for i, v in vehicles:
+            if v.sysid == gcs.sysid and not errs.failed(f"vehicles[{i}].sysid"):
+                errs.add(
+                    f"vehicles[{i}].sysid",
+                    f"sysid {v.sysid} of {v.name!r} is the ground station's own (gcs.sysid); "
+                    "give the vehicle or the GCS another one",
+                )
+    if leader.mode == "external" and duration is None and not top.has("duration"):
+        errs.add(
+            "duration",
+            "required key missing: with leader.mode external the GCS cannot know how long "
+            "the leader flies, so the formation phase needs a duration (s)",
+        )
+
+    if errs.items:
+        key, problem = errs.items[0]
+        raise MissionError(path, key, problem, errs.items)
+    return Mission(
+        name=name,
+        path=Path(path) if path is not None else None,
+        vehicles=tuple(v for _, v in vehicles),
+        formation=formation,
+        leader=leader,
+        gcs=gcs,
+        reference=reference,
+        duration=duration,
+        end_action=end_action,
+        description=description,
+    )
+
+
+def _reference(top: _Map) -> Geodetic | None:
+    m = top.sub("reference", _REFERENCE_KEYS, _REFERENCE_KEYS)
+    if m is None:
+        return None
+    lat = m.read("lat", _num(ge=-90, le=90, unit="deg"), 0.0)
+    lon = m.read("lon", _num(ge=-180, le=180, unit="deg"), 0.0)
+    alt = m.read("alt", _num(ge=-500, le=20000, unit="m AMSL"), 0.0)
+    return Geodetic(lat, lon, alt)
+
+
+def _formation(top: _Map) -> Formation:
+    d = Formation()
+    m = top.sub("formation", _FORMATION_KEYS)
+    if m is None:
+        return d
+    forward, lateral, vertical_kp = d.forward, d.lateral, d.vertical_kp
+    g = m.sub("gains", _GAINS_KEYS)
+    if g is not None:
+        forward = _pi_gains(g, "forward", d.forward)
+        lateral = _pi_gains(g, "lateral", d.lateral)
+        v = g.sub("vertical", ("kp",))
+        if v is not None:
+            vertical_kp = v.read("kp", _num(gt=0, unit="1/s"), d.vertical_kp)
+    trust, freeze = d.course_trust_speed, d.course_freeze_speed
+    c = m.sub("course", _COURSE_KEYS)
+    if c is not None:
+        trust = c.read("trust_speed", _num(gt=0, unit="m/s"), trust)
+        freeze = c.read("freeze_speed", _num(ge=0, unit="m/s"), freeze)
+        if not m.errs.failed("formation.course") and freeze >= trust:
+            given = "freeze_speed" if c.has("freeze_speed") else "trust_speed"
+            m.errs.add(
+                f"formation.course.{given}",
+                f"freeze_speed ({_fmt(freeze)} m/s) must be below trust_speed "
+                f"({_fmt(trust)} m/s): the course is trusted above trust_speed and frozen "
+                "below freeze_speed (hysteresis)",
+            )
+    return Formation(
+        forward=forward,
+        lateral=lateral,
+        vertical_kp=vertical_kp,
+        max_speed=m.read("max_speed", _num(gt=0, unit="m/s"), d.max_speed),
+        max_accel=m.read("max_accel", _num(gt=0, unit="m/s²"), d.max_accel),
+        max_climb=m.read("max_climb", _num(gt=0, unit="m/s"), d.max_climb),
+        integrator_limit=m.read("integrator_limit", _num(ge=0, unit="m·s"), d.integrator_limit),
+        course_trust_speed=trust,
+        course_freeze_speed=freeze,
+        estimate_tau=m.read("estimate_tau", _num(gt=0, unit="s"), d.estimate_tau),
+        accel_feedforward=m.read("accel_feedforward", _boolean, d.accel_feedforward),
+        lead_time=m.read("lead_time", _num(ge=0, le=1, unit="s"), d.lead_time),
+        yaw=m.read("yaw", _choice(YAW_MODES), d.yaw),
+        min_spacing=m.read("min_spacing", _num(gt=0, unit="m"), d.min_spacing),
+    )
+
+
+def _pi_gains(g: _Map, name: str, default: Gains) -> Gains:
+    m = g.sub(name, _PI_KEYS)
+    if m is None:
+        return default
+    return Gains(
+        kp=m.read("kp", _num(gt=0, unit="1/s"), default.kp),
+        ki=m.read("ki", _num(ge=0, unit="1/s²"), default.ki),
+    )
+
+
+def _vehicles(top: _Map, min_spacing: float | None) -> list[tuple[int, Vehicle]]:
+    """The vehicles that parsed, with their index in the list, after the cross-checks."""
+    errs = top.errs
+    items = top.items("vehicles", "vehicles (mappings with name, sysid, role, ...)")
+    if items is None:
+        return []
+    if not items:
+        errs.add("vehicles", "must list at least one vehicle (the leader)")
+        return []
+    vehicles: list[tuple[int, Vehicle]] = []
+    all_parsed = True
+    for i, item in enumerate(items):
+        v = _vehicle(errs, item, f"vehicles[{i}]")
+        if v is None:
+            all_parsed = False
+        else:
+            vehicles.append((i, v))
+
+    # Names and sysids are unique.
+    by_name: dict[str, int] = {}
+    by_sysid: dict[int, int] = {}
+    for i, v in vehicles:
+        if not errs.failed(f"vehicles[{i}].name"):
+            if v.name in by_name:
+                j = by_name[v.name]
+                errs.add(
+                    f"vehicles[{i}].name",
+                    f"duplicate vehicle name {v.name!r} (also vehicles[{j}]); names must be unique",
+                )
+            else:
+                by_name[v.name] = i
+        if not errs.failed(f"vehicles[{i}].sysid"):
+            if v.sysid in by_sysid:
+                j = by_sysid[v.sysid]
+                other = dict(vehicles)[j].name
+                errs.add(
+                    f"vehicles[{i}].sysid",
+                    f"duplicate sysid {v.sysid}: {v.name!r} and {other!r} (vehicles[{j}]) "
+                    "both use it; every vehicle needs its own MAVLink system id",
+                )
+            else:
+                by_sysid[v.sysid] = i
+
+    # Exactly one leader; slots for followers only.
+    roles_known = all_parsed and not any(errs.failed(f"vehicles[{i}].role") for i, _ in vehicles)
+    leaders = [(i, v) for i, v in vehicles if v.is_leader]
+    if roles_known and not leaders:
+        errs.add(
+            "vehicles",
+            f"leader missing: exactly one vehicle needs role: leader (roles: {_choices(ROLES)})",
+        )
+    for i, v in leaders[1:]:
+        errs.add(
+            f"vehicles[{i}].role",
+            f"more than one leader: {v.name!r} and {leaders[0][1].name!r} "
+            f"(vehicles[{leaders[0][0]}]) both have role: leader; exactly one vehicle leads",
+        )
+    for i, v in vehicles:
+        key = f"vehicles[{i}].slot"
+        if errs.failed(key) or errs.failed(f"vehicles[{i}].role"):
+            continue
+        if v.is_leader and v.slot is not None:
+            errs.add(
+                key,
+                f"slot given for the leader {v.name!r}: a slot is a follower's place relative "
+                "to the leader; remove it",
+            )
+        elif not v.is_leader and v.slot is None:
+            errs.add(
+                key,
+                f"slot missing for the follower {v.name!r}: give slot: [forward, right, down] "
+                "(m, in the leader's velocity frame)",
+            )
+    if min_spacing is None:
+        return vehicles
+
+    # Slots apart from each other and from the leader (at (0, 0, 0) in the slot frame).
+    leader_name = leaders[0][1].name if len(leaders) == 1 else None
+    placed: list[tuple[int, Vehicle]] = []
+    for i, v in vehicles:
+        if v.is_leader or v.slot is None or errs.failed(f"vehicles[{i}].slot"):
+            continue
+        key = f"vehicles[{i}].slot"
+        d0 = math.dist(v.slot, (0.0, 0.0, 0.0))
+        if d0 < min_spacing:
+            who = f"the leader {leader_name!r}" if leader_name is not None else "the leader"
+            errs.add(
+                key,
+                f"slot {_fmt_vec(v.slot)} of {v.name!r} is {_fmt(d0)} m from {who} (its "
+                f"position is (0, 0, 0) in the slot frame), closer than formation.min_spacing "
+                f"{_fmt(min_spacing)} m",
+            )
+        for j, w in placed:
+            assert w.slot is not None
+            d = math.dist(v.slot, w.slot)
+            if d < min_spacing:
+                errs.add(
+                    key,
+                    f"slot {_fmt_vec(v.slot)} of {v.name!r} is {_fmt(d)} m from the slot "
+                    f"{_fmt_vec(w.slot)} of {w.name!r} (vehicles[{j}]), closer than "
+                    f"formation.min_spacing {_fmt(min_spacing)} m",
+                )
+        placed.append((i, v))
+
+    # Start points apart on the ground (each vehicle takes off from below its start).
+    started: list[tuple[int, Vehicle]] = []
+    for i, v in vehicles:
+        if v.start is None or errs.failed(f"vehicles[{i}].start"):
+            continue
+        for j, w in started:
+            assert w.start is not None
+            d = math.dist(v.start[:2], w.start[:2])
+            if d < min_spacing:
+                errs.add(
+                    f"vehicles[{i}].start",
+                    f"start {_fmt_vec(v.start)} of {v.name!r} is {_fmt(d)} m (horizontally) "
+                    f"from the start {_fmt_vec(w.start)} of {w.name!r} (vehicles[{j}]), closer "
+                    f"than formation.min_spacing {_fmt(min_spacing)} m; vehicles take off "
+                    "from the ground below their start points",
+                )
+        started.append((i, v))
+    return vehicles
+
+
+def _vehicle(errs: _Errors, item: object, prefix: str) -> Vehicle | None:
+    if not isinstance(item, dict):
+        errs.add(
+            prefix,
+            f"a vehicle must be a mapping (name: ..., sysid: ..., role: ...), "
+            f"got {_describe(item)}",
+        )
+        return None
+    m = _Map(errs, item, prefix, _VEHICLE_KEYS, ("name", "sysid", "role"))
+    name = m.read("name", _text, "")
+    start = m.read("start", _vector(("north", "east", "down"), "m, common frame NED"), None)
+    if start is not None and not start[2] < 0:
+        errs.add(
+            m.key("start"),
+            f"start {_fmt_vec(start)} of {name or prefix!r} is at or below the ground: "
+            "down must be < 0 (NED: 3 m up is -3); start is the hover point after takeoff",
+        )
+    return Vehicle(
+        name=name,
+        sysid=m.read("sysid", _int(1, 254), 0),
+        role=m.read("role", _choice(ROLES), "follower"),
+        slot=_vec3(m.read("slot", _vector(("forward", "right", "down"), "m"), None)),
+        start=_vec3(start),
+        origin=_vec3(m.read("origin", _vector(("north", "east", "down"), "m"), None)),
+        flavour=m.read("flavour", _choice(FLAVOURS), "ardupilot"),
+        frame=m.read("frame", _choice(FRAMES), "x"),
+        connection=m.read("connection", _connection, None),
+    )
+
+
+def _vec3(v: tuple[float, ...] | None) -> Vec3 | None:
+    return None if v is None else (v[0], v[1], v[2])
+
+
+def _leader(top: _Map, max_speed: float | None) -> Leader:
+    errs = top.errs
+    m = top.sub("leader", _LEADER_KEYS)
+    if m is None:
+        m = _Map(errs, {}, "leader", _LEADER_KEYS)
+    mode = m.read("mode", _choice(LEADER_MODES), "scripted")
+    heading_deg = m.read("heading", _num(unit="deg"), 0.0)
+    items = m.items("segments", "segments (mappings with type and duration)")
+    segments: list[Segment] = []
+    if mode == "external" and m.has("segments") and not errs.failed("leader.mode"):
+        errs.add(
+            "leader.segments",
+            "segments given with an external leader: an external leader is only watched, "
+            "never driven; remove segments or use mode: scripted",
+        )
+    elif mode == "scripted" and not errs.failed("leader.mode"):
+        if not m.has("segments") or (items is not None and not items):
+            errs.add(
+                "leader.segments",
+                "a scripted leader needs a non-empty list of segments "
+                f"(types: {_choices(SEGMENT_KINDS)}); use mode: external to only watch it",
+            )
+        for i, item in enumerate(items or []):
+            seg = _segment(errs, item, f"leader.segments[{i}]")
+            if seg is not None:
+                segments.append(seg)
+        if not errs.failed("leader"):
+            _check_profile(errs, math.radians(heading_deg), segments, max_speed)
+    return Leader(mode=mode, heading=math.radians(heading_deg), segments=tuple(segments))
+
+
+def _segment(errs: _Errors, item: object, prefix: str) -> Segment | None:
+    if not isinstance(item, dict):
+        errs.add(
+            prefix,
+            f"a segment must be a mapping (type: ..., duration: ...), got {_describe(item)}",
+        )
+        return None
+    if "type" not in item:
+        errs.add(f"{prefix}.type", f"required key missing: one of {_choices(SEGMENT_KINDS)}")
+        return None
+    kind = item["type"]
+    if not isinstance(kind, str) or kind not in _SEGMENT_KEYS:
+        got = repr(kind) if isinstance(kind, str) else _describe(kind)
+        errs.add(
+            f"{prefix}.type",
+            f"unknown segment type {got}; allowed: {_choices(SEGMENT_KINDS)}",
+        )
+        return None
+    m = _Map(errs, item, prefix, _SEGMENT_KEYS[kind], ("duration",), what=f" for a {kind} segment")
+    duration = m.read("duration", _num(gt=0, unit="s"), 1.0)
+    label = m.read("label", _text, "")
+    if kind == "hold":
+        return Segment(kind, duration, label=label or "hold")
+    if kind == "constant":
+        velocity = m.read("velocity", _vector(("forward", "right"), "m/s"), None)
+        vel2 = None if velocity is None else (velocity[0], velocity[1])
+        return Segment(kind, duration, velocity=vel2, label=label or "uniform")
+    if kind == "accelerate":
+        forward = m.read("forward", _num(unit="m/s²"), 0.0)
+        right = m.read("right", _num(unit="m/s²"), 0.0)
+        if forward == 0 and right == 0 and not errs.failed(prefix):
+            errs.add(
+                prefix,
+                "an accelerate segment needs a non-zero forward or right acceleration (m/s²); "
+                "use a constant segment to keep the velocity",
+            )
+        if not label:
+            label = (
+                "accelerate lateral" if forward == 0
+                else ("decelerate" if forward < 0 else "accelerate forward") if right == 0
+                else "accelerate"
+            )  # fmt: skip
+        return Segment(kind, duration, accel=(forward, right), label=label)
+    # turn
+    has_rate, has_radius = m.has("rate"), m.has("radius")
+    if has_rate == has_radius:
+        errs.add(
+            prefix,
+            ("a turn takes rate or radius, not both" if has_rate
+             else "a turn needs rate (deg/s, + = right) or radius (m) with direction")
+            + ": rate: 12 turns at 12 deg/s to the right; radius: 10 with direction: left "
+            "turns on a 10 m circle at the leader's speed",
+        )  # fmt: skip
+        return Segment(kind, duration, label=label or "turn")
+    if has_rate:
+        if m.has("direction"):
+            errs.add(
+                m.key("direction"),
+                "direction is only for a turn given by radius; with rate, its sign gives "
+                "the direction (+ = right, - = left)",
+            )
+        rate = m.read("rate", _num(unit="deg/s"), 1.0)
+        if rate == 0 and not errs.failed(m.key("rate")):
+            errs.add(m.key("rate"), "must not be 0 (use a constant segment to fly straight)")
+        return Segment(
+            kind, duration, rate=math.radians(rate),
+            direction="right" if rate >= 0 else "left", label=label or "turn",
+        )  # fmt: skip
+    radius = m.read("radius", _num(gt=0, unit="m"), 1.0)
+    direction = m.read("direction", _choice(TURN_DIRECTIONS), "right")
+    return Segment(kind, duration, radius=radius, direction=direction, label=label or "turn")
+
+
+def _check_profile(
+    errs: _Errors, heading: float, segments: Sequence[Segment], max_speed: float | None
+) -> None:
+    """Walk the scripted profile: radius turns need a moving leader; followers must keep up.
+
+    Velocity (forward, right) of a segment is in the course frame at its
+    start: forward along the leader's ground velocity, or along its last
+    course (initially ``heading``) when it is stopped.
+    """
+    course = heading
+    vn = ve = 0.0
+    for i, seg in enumerate(segments):
+        key = f"leader.segments[{i}]"
+        c, s = math.cos(course), math.sin(course)
+        if seg.kind == "hold":
+            vn = ve = 0.0
+        elif seg.kind == "constant" and seg.velocity is not None:
+            f, r = seg.velocity
+            vn, ve = c * f - s * r, s * f + c * r
+        elif seg.kind == "accelerate":
+            f, r = seg.accel
+            vn += (c * f - s * r) * seg.duration
+            ve += (s * f + c * r) * seg.duration
+        elif seg.kind == "turn":
+            speed = math.hypot(vn, ve)
+            if seg.rate is not None:
+                rate = seg.rate
+            elif speed < _STOPPED:
+                errs.add(
+                    key,
+                    "a turn given by radius needs a moving leader, but the leader is stopped "
+                    "at the start of this segment; give rate (deg/s) or a velocity first",
+                )
+                return
+            else:
+                assert seg.radius is not None
+                rate = speed / seg.radius * (1.0 if seg.direction == "right" else -1.0)
+            turn = rate * seg.duration
+            ct, st = math.cos(turn), math.sin(turn)
+            vn, ve = ct * vn - st * ve, st * vn + ct * ve
+            if speed < _STOPPED:
+                course += turn
+        speed = math.hypot(vn, ve)
+        if speed >= _STOPPED:
+            course = math.atan2(ve, vn)
+        if not _check_speed(errs, key, speed, max_speed):
+            return
+
+
+def _check_speed(errs: _Errors, key: str, speed: float, max_speed: float | None) -> bool:
+    """Record a problem when the leader outruns the followers' speed limit."""
+    if max_speed is None or speed <= max_speed + 1e-9:
+        return True
+    errs.add(
+        key,
+        f"the leader reaches {_fmt(speed)} m/s in this segment, above formation.max_speed "
+        f"{_fmt(max_speed)} m/s: the followers could not keep up",
+    )
+    return False
+
+
+def _gcs(top: _Map) -> Gcs:
+    d = Gcs()
+    m = top.sub("gcs", _GCS_KEYS)
+    if m is None:
+        return d
+    links = d.links
+    items = m.items("links", "connection strings, e.g. [udpin:0.0.0.0:14550]")
+    if items is not None:
+        if not items:
+            m.errs.add(
+                "gcs.links",
+                f"must list at least one connection string (default: [{d.links[0]}])",
+            )
+        parsed: list[str] = []
+        for i, text in enumerate(items):
+            key = f"gcs.links[{i}]"
+            try:
+                link = _connection(text, key)
+            except _Invalid as exc:
+                m.errs.add(exc.key, exc.problem)
+                continue
+            if link in parsed:
+                m.errs.add(key, f"duplicate link {link!r} (also gcs.links[{parsed.index(link)}])")
+            parsed.append(link)
+        links = tuple(parsed)
+    telemetry_rate = m.read("telemetry_rate", _num(gt=0, le=100, unit="Hz"), d.telemetry_rate)
+    stale_timeout = m.read("stale_timeout", _num(gt=0, unit="s"), d.stale_timeout)
+    if (
+        not m.errs.failed("gcs.telemetry_rate")
+        and not m.errs.failed("gcs.stale_timeout")
+        and stale_timeout < 2.0 / telemetry_rate
+    ):
+        m.errs.add(
+            "gcs.stale_timeout" if m.has("stale_timeout") else "gcs.telemetry_rate",
+            f"stale_timeout {_fmt(stale_timeout)} s is shorter than two telemetry periods "
+            f"({_fmt(2.0 / telemetry_rate)} s at telemetry_rate {_fmt(telemetry_rate)} Hz): "
+            "every vehicle would go stale between two position messages",
+        )
+    return Gcs(
+        links=links,
+        sysid=m.read("sysid", _int(1, 255), d.sysid),
+        rate=m.read("rate", _num(gt=0, le=100, unit="Hz"), d.rate),
+        telemetry_rate=telemetry_rate,
+        stale_timeout=stale_timeout,
+        connect_timeout=m.read("connect_timeout", _num(ge=0, unit="s"), d.connect_timeout),
+    )

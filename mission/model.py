@@ -1,0 +1,207 @@
+"""The mission: one file that describes one flight, for the simulator and the GCS.
+
+These frozen dataclasses are what ``mission.loader.load_mission`` returns
+after validating a YAML file (the schema, key by key, is in
+``mission/README.md``). Units are SI; positions are NED metres; angles are
+radians here (the YAML gives degrees where it says so).
+
+Frames:
+
+* the **common frame** is NED with its origin at ``Mission.reference`` (the
+  geodetic point), or, when the mission gives no reference, at the leader's
+  own origin; ``Vehicle.start`` and ``Vehicle.origin`` are in it;
+* a **slot** is (forward, right, down) metres in the leader's velocity frame:
+  forward along the leader's ground course.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mission.geo import Geodetic
+
+Vec3 = tuple[float, float, float]
+
+ROLES = ("leader", "follower")
+FLAVOURS = ("ardupilot", "px4")
+FRAMES = ("x", "+")
+SEGMENT_KINDS = ("hold", "constant", "accelerate", "turn")
+END_ACTIONS = ("hold", "land")
+YAW_MODES = ("hold", "course")
+
+#: Default geodetic reference when a mission gives none: ArduPilot SITL's
+#: default home (CMAC, Canberra), so simulated vehicles sit where SITL's do.
+DEFAULT_REFERENCE = Geodetic(-35.363262, 149.165237, 584.09)
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """One vehicle of the mission, known by its MAVLink system id."""
+
+    name: str
+    sysid: int
+    role: str
+    #: Slot (forward, right, down) in m in the leader's velocity frame; followers only.
+    slot: Vec3 | None = None
+    #: Hover point after takeoff in the common frame, NED m (the simulator
+    #: places the vehicle on the ground below it, with its own local origin
+    #: there, as SITL does). None: the simulator spreads vehicles on a line.
+    start: Vec3 | None = None
+    #: The vehicle's local origin in the common frame, NED m. When set, the
+    #: GCS uses it instead of the vehicle's GPS_GLOBAL_ORIGIN/HOME_POSITION
+    #: (for vehicles without GPS, or with unreliable origins).
+    origin: Vec3 | None = None
+    #: Autopilot flavour the simulator gives this vehicle (the GCS detects the
+    #: flavour of whatever answers from HEARTBEAT).
+    flavour: str = "ardupilot"
+    #: Airframe the simulator gives it: "x" (paper eq. 3) or "+" (eq. 2).
+    frame: str = "x"
+    #: How the GCS reaches this vehicle, if not over the mission's shared
+    #: links: a connection string from the GCS's side (``udpin:``,
+    #: ``udpout:``, ``tcp:``, ``DEVICE:BAUD``).
+    connection: str | None = None
+
+    @property
+    def is_leader(self) -> bool:
+        return self.role == "leader"
+
+    @property
+    def takeoff_altitude(self) -> float:
+        """Altitude above its start point it takes off to, m (positive up)."""
+        return -self.start[2] if self.start is not None else 3.0
+
+
+@dataclass(frozen=True)
+class Gains:
+    """PI gains of one horizontal channel: kp in 1/s, ki in 1/s²."""
+
+    kp: float
+    ki: float
+
+
+@dataclass(frozen=True)
+class Formation:
+    """Parameters of the formation law (gcs/formation.py)."""
+
+    forward: Gains = Gains(1.0, 0.1)
+    lateral: Gains = Gains(1.0, 0.1)
+    #: Altitude channel proportional gain, 1/s.
+    vertical_kp: float = 1.0
+    #: Horizontal speed command limit, m/s.
+    max_speed: float = 5.0
+    #: Horizontal command acceleration limit, m/s².
+    max_accel: float = 3.0
+    #: Vertical speed command limit, m/s.
+    max_climb: float = 1.5
+    #: Anti-windup: limit on each integrated error, m·s.
+    integrator_limit: float = 2.0
+    #: Leader course is trusted above this ground speed, m/s ...
+    course_trust_speed: float = 1.0
+    #: ... and frozen below this one (hysteresis), m/s.
+    course_freeze_speed: float = 0.5
+    #: Time constant of the course-rate and acceleration estimates, s.
+    estimate_tau: float = 0.3
+    #: Send the slot's acceleration as SET_POSITION_TARGET acceleration
+    #: feedforward (DESIGN law item 7).
+    accel_feedforward: bool = True
+    #: Predict the leader's state this far ahead to cover telemetry and
+    #: velocity-loop lag, s (0: no prediction).
+    lead_time: float = 0.0
+    #: "hold": followers keep their yaw; "course": they face the leader's course.
+    yaw: str = "hold"
+    #: Minimum allowed distance between two slots (and the leader), m.
+    min_spacing: float = 1.0
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One piece of a scripted leader profile.
+
+    ``hold``: stop and hover. ``constant``: keep the current velocity, or set
+    ``velocity`` (forward, right) m/s in the course frame at the segment
+    start. ``accelerate``: constant acceleration (forward, right) m/s² in the
+    course frame at the segment start. ``turn``: rotate the velocity at
+    ``rate`` rad/s (positive = right, clockwise seen from above); given by
+    radius the rate is speed/radius.
+    """
+
+    kind: str
+    duration: float
+    velocity: tuple[float, float] | None = None
+    accel: tuple[float, float] = (0.0, 0.0)
+    rate: float | None = None
+    radius: float | None = None
+    #: "right" or "left" for a turn given by radius.
+    direction: str = "right"
+    #: Label used in metrics and plots ("uniform", "accelerate forward", ...).
+    label: str = ""
+
+
+@dataclass(frozen=True)
+class Leader:
+    """How the leader flies: ``scripted`` (the GCS drives it) or ``external`` (only watched)."""
+
+    mode: str = "scripted"
+    #: Initial course of a scripted profile, rad from north (clockwise).
+    heading: float = 0.0
+    segments: tuple[Segment, ...] = ()
+
+    @property
+    def profile_duration(self) -> float:
+        return sum(s.duration for s in self.segments)
+
+
+@dataclass(frozen=True)
+class Gcs:
+    """Ground-station settings."""
+
+    #: Connection strings from the GCS's side, shared by all vehicles.
+    links: tuple[str, ...] = ("udpin:127.0.0.1:14550",)
+    #: The GCS's own MAVLink system id.
+    sysid: int = 255
+    #: Setpoint rate to every vehicle, Hz.
+    rate: float = 20.0
+    #: Telemetry rate asked of every vehicle (LOCAL_POSITION_NED), Hz.
+    telemetry_rate: float = 20.0
+    #: A vehicle whose position has not updated for this long is stale, s.
+    stale_timeout: float = 0.5
+    #: Give up waiting for mission vehicles after this long, s (0: wait forever).
+    connect_timeout: float = 120.0
+
+
+@dataclass(frozen=True)
+class Mission:
+    """A validated mission file."""
+
+    name: str
+    path: Path | None
+    vehicles: tuple[Vehicle, ...]
+    formation: Formation = field(default_factory=Formation)
+    leader: Leader = field(default_factory=Leader)
+    gcs: Gcs = field(default_factory=Gcs)
+    #: Geodetic point of the common frame's origin; None: the leader's origin.
+    reference: Geodetic | None = None
+    #: Formation phase length, s; None: the scripted profile's length.
+    duration: float | None = None
+    #: What the vehicles do when the formation phase ends.
+    end_action: str = "hold"
+    description: str = ""
+
+    @property
+    def leader_vehicle(self) -> Vehicle:
+        return next(v for v in self.vehicles if v.is_leader)
+
+    @property
+    def followers(self) -> tuple[Vehicle, ...]:
+        return tuple(v for v in self.vehicles if not v.is_leader)
+
+    @property
+    def flight_duration(self) -> float:
+        """Length of the formation phase, s."""
+        if self.duration is not None:
+            return self.duration
+        return self.leader.profile_duration
+
+    def by_sysid(self, sysid: int) -> Vehicle | None:
+        return next((v for v in self.vehicles if v.sysid == sysid), None)

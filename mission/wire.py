@@ -1,0 +1,216 @@
+"""MAVLink on the wire, shared by the simulated vehicles and the ground station.
+
+Framing, CRC and encode/decode are pymavlink's generated ``ardupilotmega``
+dialect (MAVLink 2; it includes ``common``). What this module adds is a frame
+splitter that never raises: every byte that arrives is either part of a
+decoded frame or counted as something dropped (garbage between frames, a
+truncated or oversized datagram, a bad CRC, an unknown message id), so a link
+survives anything and the counts say what it survived.
+
+Datagram links (UDP) decode each datagram on its own: a frame cut off at the
+end of a datagram is dropped, never glued to the next one. Stream links (TCP,
+serial) keep the undecoded tail for the next read.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+STX_V1 = 0xFE
+STX_V2 = 0xFD
+_IFLAG_SIGNED = 0x01
+_SIGNATURE_LEN = 13
+#: Largest datagram accepted; anything bigger is dropped whole and counted.
+#: A MAVLink 2 frame is at most 280 bytes; senders pack several per datagram
+#: up to the path MTU, never near this.
+MAX_DATAGRAM_BYTES = 4096
+#: A stream buffer that grows past this without yielding a frame is reset.
+_MAX_STREAM_TAIL = 4 * 280
+
+Message = mavlink.MAVLink_message
+
+
+@dataclass
+class Counters:
+    """What one link (or one vehicle endpoint) received, and what it dropped.
+
+    ``packets`` are frames that decoded; everything else is dropped and
+    counted by reason. ``rejected`` is for frames that decoded but that the
+    layer above refused (wrong target, non-finite values, a sysid not in the
+    mission, a sysid from a second address).
+    """
+
+    packets: int = 0
+    bytes: int = 0
+    mavlink1: int = 0
+    bad_crc: int = 0
+    unknown_id: int = 0
+    malformed: int = 0
+    truncated: int = 0
+    oversized: int = 0
+    garbage_bytes: int = 0
+    rejected: int = 0
+
+    @property
+    def dropped(self) -> int:
+        """Frames or datagrams lost for any reason (garbage bytes not included)."""
+        return (
+            self.bad_crc
+            + self.unknown_id
+            + self.malformed
+            + self.truncated
+            + self.oversized
+            + self.rejected
+        )
+
+    def as_dict(self) -> dict[str, int]:
+        d = asdict(self)
+        d["dropped"] = self.dropped
+        return d
+
+
+def frame_length(buf: bytes | bytearray, i: int) -> int | None:
+    """Length in bytes of the frame starting at ``buf[i]`` (a STX byte).
+
+    Returns None when the header itself is incomplete or declares invalid
+    incompatibility flags (so it cannot be a frame start).
+    """
+    n = len(buf) - i
+    if buf[i] == STX_V1:
+        if n < 2:
+            return None
+        return 6 + buf[i + 1] + 2
+    if n < 3:
+        return None
+    flags = buf[i + 2]
+    if flags & ~_IFLAG_SIGNED:
+        return None
+    return 10 + buf[i + 1] + 2 + (_SIGNATURE_LEN if flags & _IFLAG_SIGNED else 0)
+
+
+class FrameDecoder:
+    """Splits bytes into MAVLink 1/2 frames and decodes them, counting losses.
+
+    ``feed`` returns ``(message, raw_frame)`` pairs in arrival order. It does
+    not raise on any input.
+    """
+
+    def __init__(self, *, stream: bool = False, counters: Counters | None = None) -> None:
+        self.stream = stream
+        self.counters = counters if counters is not None else Counters()
+        self._mav = mavlink.MAVLink(None)
+        self._tail = bytearray()
+
+    def feed(self, data: bytes | bytearray) -> list[tuple[Message, bytes]]:
+        c = self.counters
+        c.bytes += len(data)
+        if not self.stream:
+            if len(data) > MAX_DATAGRAM_BYTES:
+                c.oversized += 1
+                return []
+            return self._scan(bytes(data), final=True)[0]
+        self._tail += data
+        out, used = self._scan(bytes(self._tail), final=False)
+        del self._tail[:used]
+        if len(self._tail) > _MAX_STREAM_TAIL:
+            c.garbage_bytes += len(self._tail)
+            self._tail.clear()
+        return out
+
+    def _scan(self, buf: bytes, *, final: bool) -> tuple[list[tuple[Message, bytes]], int]:
+        """Decode frames in ``buf``; returns them and how many bytes were consumed.
+
+        With ``final`` False (streams) an incomplete frame at the end is left
+        unconsumed for the next call; with ``final`` True it is dropped.
+        """
+        c = self.counters
+        out: list[tuple[Message, bytes]] = []
+        i = 0
+        n = len(buf)
+        while i < n:
+            b = buf[i]
+            if b != STX_V1 and b != STX_V2:
+                j = i + 1
+                while j < n and buf[j] != STX_V1 and buf[j] != STX_V2:
+                    j += 1
+                c.garbage_bytes += j - i
+                i = j
+                continue
+            length = frame_length(buf, i)
+            if length is None:
+                if not final and n - i < 3:
+                    return out, i  # header incomplete: wait for more bytes
+                c.garbage_bytes += 1
+                i += 1
+                continue
+            if i + length > n:
+                if not final:
+                    return out, i
+                c.truncated += 1
+                c.garbage_bytes += 1
+                i += 1
+                continue
+            frame = buf[i : i + length]
+            msg = self._decode(frame)
+            if msg is None:
+                # A bad frame whose declared length lands on another frame
+                # start (or the end) was probably only corrupted inside:
+                # skip all of it. Otherwise the length byte itself may be
+                # wrong, so resynchronise on the next byte.
+                end = i + length
+                if end == n or buf[end] in (STX_V1, STX_V2):
+                    i = end
+                else:
+                    i += 1
+                continue
+            out.append((msg, frame))
+            i += length
+        return out, n
+
+    def _decode(self, frame: bytes) -> Message | None:
+        c = self.counters
+        try:
+            msg = self._mav.decode(bytearray(frame))
+        except mavlink.MAVError as err:
+            if "CRC" in err.message:
+                c.bad_crc += 1
+            else:
+                c.malformed += 1
+            return None
+        except Exception:  # pymavlink can fail in odd ways on hostile input
+            c.malformed += 1
+            return None
+        if isinstance(msg, mavlink.MAVLink_unknown):
+            c.unknown_id += 1
+            return None
+        c.packets += 1
+        if frame[0] == STX_V1:
+            c.mavlink1 += 1
+        return msg
+
+
+class FrameEncoder:
+    """Packs messages as MAVLink 2 frames from one (sysid, compid), with its own sequence."""
+
+    def __init__(self, sysid: int, compid: int) -> None:
+        self._mav = mavlink.MAVLink(None, sysid, compid)
+        self.sysid = sysid
+        self.compid = compid
+
+    def encode(self, msg: Message) -> bytes:
+        frame = bytes(msg.pack(self._mav))
+        self._mav.seq = (self._mav.seq + 1) % 256
+        return frame
+
+
+def source_of(msg: Message) -> tuple[int, int]:
+    """(sysid, compid) of a decoded message."""
+    return msg.get_srcSystem(), msg.get_srcComponent()
+
+
+def fields(msg: Message) -> dict[str, Any]:
+    """A decoded message's fields as a plain dict (for logs and tests)."""
+    return msg.to_dict()
