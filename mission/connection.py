@@ -74,6 +74,9 @@ class ConnectionStringError(ValueError):
         )
         super().__init__(f"connection string {shown}: {problem}; accepted forms: {ACCEPTED_FORMS}")
 
+    def __reduce__(self) -> tuple[type[ConnectionStringError], tuple[object, str]]:
+        return type(self), (self.text, self.problem)
+
 
 @dataclass(frozen=True)
 class Connection:

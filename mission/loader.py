@@ -236,6 +236,11 @@ def _fmt(x: float) -> str:
     return f"{x:.6g}"
 
 
+def _dist(x: float) -> str:
+    """A distance for a message, m: 0.539, 1.2."""
+    return f"{x:.3g}"
+
+
 def _fmt_vec(v: Sequence[float]) -> str:
     return "(" + ", ".join(_fmt(x) for x in v) + ")"
 
@@ -260,7 +265,7 @@ def _describe(value: object) -> str:
     if isinstance(value, list | tuple):
         return f"a list of {len(value)}"
     if isinstance(value, float):
-        return _fmt(value)
+        return repr(value)
     if isinstance(value, int):
         return str(value)
     return f"a {type(value).__name__}"
@@ -297,7 +302,7 @@ def _num(
         for op, b in ((">", gt), (">=", ge), ("<", lt), ("<=", le))
         if b is not None
     ]
-    suffix = f" {unit}" if unit else ""
+    suffix = "" if not unit else f" ({unit})" if unit[0].isdigit() else f" {unit}"
 
     def conv(value: object, key: str) -> float:
         f = _number(value, key)
@@ -519,8 +524,9 @@ def parse_mission(data: object, path: str | os.PathLike[str] | None = None) -> M
         )
 
     if errs.items:
-        key, problem = errs.items[0]
-        raise MissionError(path, key, problem, errs.items)
+        problems = _in_file_order(errs.items, data)
+        key, problem = problems[0]
+        raise MissionError(path, key, problem, problems)
     return Mission(
         name=name,
         path=Path(path) if path is not None else None,
@@ -533,6 +539,18 @@ def parse_mission(data: object, path: str | os.PathLike[str] | None = None) -> M
         end_action=end_action,
         description=description,
     )
+
+
+def _in_file_order(items: list[tuple[str, str]], data: dict[Any, Any]) -> list[tuple[str, str]]:
+    """Problems sorted by their top-level key's place in the file, then by list index (stable)."""
+    order = {k: i for i, k in enumerate(data)}
+
+    def section(item: tuple[str, str]) -> tuple[int, int]:
+        head = re.split(r"[.\[]", item[0], maxsplit=1)[0]
+        index = re.search(r"\[(\d+)\]", item[0])
+        return order.get(head, len(order)), int(index.group(1)) if index else -1
+
+    return sorted(items, key=section)
 
 
 def _reference(top: _Map) -> Geodetic | None:
@@ -687,7 +705,7 @@ def _vehicles(top: _Map, min_spacing: float | None) -> list[tuple[int, Vehicle]]
             who = f"the leader {leader_name!r}" if leader_name is not None else "the leader"
             errs.add(
                 key,
-                f"slot {_fmt_vec(v.slot)} of {v.name!r} is {_fmt(d0)} m from {who} (its "
+                f"slot {_fmt_vec(v.slot)} of {v.name!r} is {_dist(d0)} m from {who} (its "
                 f"position is (0, 0, 0) in the slot frame), closer than formation.min_spacing "
                 f"{_fmt(min_spacing)} m",
             )
@@ -697,7 +715,7 @@ def _vehicles(top: _Map, min_spacing: float | None) -> list[tuple[int, Vehicle]]
             if d < min_spacing:
                 errs.add(
                     key,
-                    f"slot {_fmt_vec(v.slot)} of {v.name!r} is {_fmt(d)} m from the slot "
+                    f"slot {_fmt_vec(v.slot)} of {v.name!r} is {_dist(d)} m from the slot "
                     f"{_fmt_vec(w.slot)} of {w.name!r} (vehicles[{j}]), closer than "
                     f"formation.min_spacing {_fmt(min_spacing)} m",
                 )
@@ -714,7 +732,7 @@ def _vehicles(top: _Map, min_spacing: float | None) -> list[tuple[int, Vehicle]]
             if d < min_spacing:
                 errs.add(
                     f"vehicles[{i}].start",
-                    f"start {_fmt_vec(v.start)} of {v.name!r} is {_fmt(d)} m (horizontally) "
+                    f"start {_fmt_vec(v.start)} of {v.name!r} is {_dist(d)} m (horizontally) "
                     f"from the start {_fmt_vec(w.start)} of {w.name!r} (vehicles[{j}]), closer "
                     f"than formation.min_spacing {_fmt(min_spacing)} m; vehicles take off "
                     "from the ground below their start points",
@@ -760,6 +778,8 @@ def _vec3(v: tuple[float, ...] | None) -> Vec3 | None:
 def _leader(top: _Map, max_speed: float | None) -> Leader:
     errs = top.errs
     m = top.sub("leader", _LEADER_KEYS)
+    if m is None and top.has("leader"):
+        return Leader()  # not a mapping: reported
     if m is None:
         m = _Map(errs, {}, "leader", _LEADER_KEYS)
     mode = m.read("mode", _choice(LEADER_MODES), "scripted")
@@ -836,10 +856,10 @@ def _segment(errs: _Errors, item: object, prefix: str) -> Segment | None:
     if has_rate == has_radius:
         errs.add(
             prefix,
-            ("a turn takes rate or radius, not both" if has_rate
-             else "a turn needs rate (deg/s, + = right) or radius (m) with direction")
-            + ": rate: 12 turns at 12 deg/s to the right; radius: 10 with direction: left "
-            "turns on a 10 m circle at the leader's speed",
+            ("a turn takes either rate or radius, not both" if has_rate
+             else "a turn needs rate or radius")
+            + ": rate in deg/s (+ = right, - = left), or radius in m (> 0) with "
+            "direction right or left (the rate is then the leader's speed / radius)",
         )  # fmt: skip
         return Segment(kind, duration, label=label or "turn")
     if has_rate:

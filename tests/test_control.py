@@ -42,7 +42,7 @@ def test_velocity_step_reaches_90_percent_in_1_5_s_with_little_overshoot(cp):
 
 def test_shaped_2_m_s_step_is_like_arducopter():
     # DESIGN: 63 % in about 0.9 s, < 3 % overshoot, peak acceleration about 2.5 m/s²
-    t, s, v = step_response(SHAPED, amplitude=2.0)
+    t, s, _ = step_response(SHAPED, amplitude=2.0)
     t63 = t[np.argmax(s >= 0.63)]
     assert 0.6 <= t63 <= 1.1
     assert s.max() < 1.03

@@ -252,7 +252,9 @@ def control_step(state, sp, mode, memory, c, qp, mixer, dt, throttle):
             mem[2], mem[5], mem[8] = s[5], 0.0, s[2]
         else:
             vz_t = min(max(sp[i, 5], -ci[C_SPEED_UP]), ci[C_SPEED_DOWN])
-            mem[2], mem[5] = _shape_axis(mem[2], mem[5], vz_t, sp[i, 8], ci[C_ACC_Z], ci[C_JERK_Z], dt)
+            mem[2], mem[5] = _shape_axis(
+                mem[2], mem[5], vz_t, sp[i, 8], ci[C_ACC_Z], ci[C_JERK_Z], dt
+            )
             mem[8] += mem[2] * dt
             lim = ci[C_LEASH_Z] if ci[C_JERK_Z] > 0.0 else 0.0
             lz = min(max(mem[8] - s[2], -lim), lim)

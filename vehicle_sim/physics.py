@@ -209,9 +209,7 @@ def _ground_contact(s, alloc, p):
     if f >= m * g:
         return False
     # resting: level (keep yaw), no motion
-    yaw = math.atan2(
-        2.0 * (s[6] * s[9] + s[7] * s[8]), 1.0 - 2.0 * (s[8] * s[8] + s[9] * s[9])
-    )
+    yaw = math.atan2(2.0 * (s[6] * s[9] + s[7] * s[8]), 1.0 - 2.0 * (s[8] * s[8] + s[9] * s[9]))
     s[6] = math.cos(0.5 * yaw)
     s[7] = 0.0
     s[8] = 0.0

@@ -1,0 +1,150 @@
+"""Command line: ``python -m vehicle_sim`` starts simulated quadrotors on UDP.
+
+Examples::
+
+    python -m vehicle_sim                          # one ArduCopter-like vehicle
+    python -m vehicle_sim --count 5 --flavour px4  # five PX4-like vehicles, sysids 1..5
+    python -m vehicle_sim --mission mission/paper_table3.yaml --speedup 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import signal
+import sys
+import time
+
+from mission.connection import ConnectionStringError, parse_connection
+from mission.model import DEFAULT_REFERENCE
+from vehicle_sim.autopilot import Options
+from vehicle_sim.simulator import Simulator, line_specs, mission_specs
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m vehicle_sim",
+        description=(
+            "Simulated quadrotors (the paper's model) that speak MAVLink 2 like ArduCopter or "
+            "PX4, one UDP socket per vehicle. Each vehicle boots landed and disarmed at its "
+            "start point, which is also its local origin (like SITL instances). Stop with "
+            "Ctrl-C (SIGINT) or SIGTERM."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--count", type=int, default=1, help="number of vehicles (without --mission)")
+    p.add_argument(
+        "--sysid",
+        type=int,
+        default=1,
+        help="MAVLink system id of the first vehicle; vehicle i gets SYSID+i",
+    )
+    p.add_argument(
+        "--flavour",
+        choices=["ardupilot", "px4"],
+        default=None,
+        help="autopilot to imitate (default: ardupilot, or each vehicle's flavour in the mission)",
+    )
+    p.add_argument(
+        "--frame",
+        choices=["x", "+"],
+        default="x",
+        help="airframe: 'x' (paper eq. 3) or '+' (eq. 2)",
+    )
+    p.add_argument(
+        "--connect",
+        default=None,
+        metavar="URL",
+        help=(
+            "udpout:HOST:PORT sends to a GCS there (every vehicle from its own socket); "
+            "udpin:HOST:PORT listens, vehicle i on PORT+i. Default: udpout:127.0.0.1:14550, "
+            "or with --mission the mirror of each vehicle's (or the GCS's) link"
+        ),
+    )
+    p.add_argument(
+        "--speedup",
+        type=float,
+        default=1.0,
+        help="run physics and every clock K times faster than real time",
+    )
+    p.add_argument(
+        "--mission",
+        metavar="FILE",
+        help="take vehicles, sysids, starts and flavours from a mission file",
+    )
+    p.add_argument(
+        "--estimate-delay",
+        type=float,
+        default=Options.estimate_delay,
+        metavar="S",
+        help="simulated seconds after boot until the position estimate is ready (arming waits)",
+    )
+    p.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="stop after S simulated seconds"
+    )
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        connect = parse_connection(args.connect) if args.connect else None
+    except ConnectionStringError as err:
+        print(f"vehicle_sim: --connect: {err}", file=sys.stderr)
+        return 2
+    if connect is not None and connect.kind not in ("udpin", "udpout"):
+        print(
+            f"vehicle_sim: --connect: a simulated vehicle speaks udpin or udpout, not {connect}",
+            file=sys.stderr,
+        )
+        return 2
+    if not args.speedup > 0:
+        print("vehicle_sim: --speedup must be positive", file=sys.stderr)
+        return 2
+    reference = DEFAULT_REFERENCE
+    if args.mission:
+        from mission.loader import MissionError, load_mission
+
+        try:
+            mission = load_mission(args.mission)
+        except MissionError as err:
+            print(f"vehicle_sim: {err}", file=sys.stderr)
+            return 2
+        specs = mission_specs(mission, connect, args.flavour)
+        reference = mission.reference or DEFAULT_REFERENCE
+    else:
+        if not args.sysid >= 1 or args.sysid + args.count - 1 > 254 or args.count < 1:
+            print("vehicle_sim: sysids must lie in 1..254", file=sys.stderr)
+            return 2
+        specs = line_specs(
+            args.count,
+            args.sysid,
+            args.flavour or "ardupilot",
+            args.frame,
+            connect or parse_connection("udpout:127.0.0.1:14550"),
+        )
+    sim = Simulator(
+        specs, reference, options=Options(estimate_delay=args.estimate_delay), epoch=time.time()
+    )
+    links = sorted({str(s.connection) for s in specs})
+    print(
+        f"vehicle_sim: {len(specs)} vehicle(s) sysid {specs[0].sysid}..{specs[-1].sysid}, "
+        f"{', '.join(sorted({s.flavour for s in specs}))}, {', '.join(links)}, "
+        f"speedup {args.speedup:g}",
+        flush=True,
+    )
+    return asyncio.run(_run(sim, args.speedup, args.duration))
+
+
+async def _run(sim: Simulator, speedup: float, duration: float | None) -> int:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    await sim.run(speedup, stop, duration)
+    print(f"vehicle_sim: stopped at t = {sim.t:.1f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,854 @@
+"""Autopilot mode logic of one simulated vehicle, in two flavours.
+
+``ArduCopter`` and ``PX4`` reproduce what a ground station meets on the real
+autopilots (DESIGN.md, "Talking like an autopilot"): their mode numbers,
+arming rules, takeoff, landing, hold, and how they treat streamed
+SET_POSITION_TARGET_LOCAL_NED setpoints and their loss. Each autopilot owns
+one row of the batched ``Vehicles`` arrays and writes that row's setpoint and
+mode bits; the inner loops (control.py) do the flying.
+
+Nothing here reads a clock: every call takes ``t``, seconds since the
+vehicle booted, on the simulation clock. Nothing here touches MAVLink
+framing either: endpoint.py decodes messages and calls these methods with
+plain numbers, and turns ``events`` (status texts, origin/home set) into
+messages.
+
+Positions given to and returned by an autopilot are in the vehicle's own
+local NED frame (origin: its EKF origin), as on a real autopilot; the world
+frame of ``Vehicles`` is reached by adding ``origin``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from vehicle_sim import control as C
+from vehicle_sim.control import ControlParams
+from vehicle_sim.vehicles import Vehicles
+
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+DENIED = mavlink.MAV_RESULT_DENIED
+FAILED = mavlink.MAV_RESULT_FAILED
+UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
+
+# SET_POSITION_TARGET type_mask bits
+_IGNORE_POS = 0b111
+_IGNORE_VEL = 0b111 << 3
+_IGNORE_ACC = 0b111 << 6
+_IGNORE_YAW = 1 << 10
+_IGNORE_YAW_RATE = 1 << 11
+
+#: Setpoints beyond these are refused as absurd, never flown.
+MAX_SETPOINT_DISTANCE = 10_000.0  # m from the origin
+MAX_SETPOINT_SPEED = 50.0  # m/s
+MAX_SETPOINT_ACCEL = 50.0  # m/s²
+MAX_SETPOINT_YAW_RATE = 10.0  # rad/s
+
+SUPPORTED_FRAMES = (
+    mavlink.MAV_FRAME_LOCAL_NED,
+    mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
+    mavlink.MAV_FRAME_BODY_NED,
+    mavlink.MAV_FRAME_BODY_OFFSET_NED,
+)
+
+
+@dataclass
+class StatusText:
+    """A STATUSTEXT to send (severity: MAV_SEVERITY_*)."""
+
+    severity: int
+    text: str
+
+
+@dataclass
+class OriginSet:
+    """The EKF origin became known: send GPS_GLOBAL_ORIGIN unsolicited."""
+
+
+@dataclass
+class HomeSet:
+    """Home was set: send HOME_POSITION unsolicited."""
+
+
+Event = StatusText | OriginSet | HomeSet
+
+
+@dataclass
+class Param:
+    """One autopilot parameter; ``kind`` is a MAV_PARAM_TYPE_*."""
+
+    value: float
+    kind: int = mavlink.MAV_PARAM_TYPE_REAL32
+    writable: bool = True
+
+
+@dataclass
+class Setpoint:
+    """An accepted position target, converted to the world frame (NED, SI)."""
+
+    t: float
+    pos: np.ndarray | None
+    vel: np.ndarray | None
+    acc: np.ndarray | None
+    yaw: float | None
+    yaw_rate: float | None
+    # as received, for the POSITION_TARGET_LOCAL_NED echo (local frame)
+    type_mask: int = 0
+    local: tuple[float, ...] = ()
+
+
+@dataclass
+class Options:
+    """Simulation options of one autopilot (not MAVLink parameters)."""
+
+    #: Seconds after boot before the position estimate is ready (arming and
+    #: LOCAL_POSITION_NED wait for it).
+    estimate_delay: float = 5.0
+    #: ArduCopter only: seconds after boot at which the initial flight mode
+    #: (STABILIZE) is applied, overriding a mode set before (0: never).
+    mode_override_time: float = 3.0
+    #: PX4 only: seconds of setpoint streaming needed before OFFBOARD.
+    offboard_prestream: float = 1.0
+
+
+@dataclass
+class _Flight:
+    """What the vehicle is doing, flavour-independent."""
+
+    armed: bool = False
+    armed_at: float = 0.0
+    taking_off: bool = False
+    takeoff_z: float = 0.0  # world NED z target
+    landing: bool = False
+    landed_since: float | None = 0.0
+    hold_pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    hold_yaw: float = 0.0
+    setpoint: Setpoint | None = None
+
+
+class Autopilot:
+    """Logic both flavours share (arming, takeoff, land, hold, setpoints), for row ``index``."""
+
+    flavour = ""
+    mav_autopilot = 0
+
+    def __init__(
+        self,
+        vehicles: Vehicles,
+        index: int,
+        sysid: int,
+        origin: np.ndarray,
+        options: Options | None = None,
+        control_params: ControlParams | None = None,
+    ) -> None:
+        self.v = vehicles
+        self.i = index
+        self.sysid = sysid
+        #: World NED position of this vehicle's local origin (its EKF origin), m.
+        self.origin = np.asarray(origin, dtype=float).copy()
+        #: World NED position of home (where it booted), m.
+        self.home = vehicles.pos[index].copy()
+        self.options = options or Options()
+        self.control_params = control_params or self.default_control_params()
+        vehicles.set_control_params(index, self.control_params)
+        self.flight = _Flight()
+        self.flight.hold_pos = self.home.copy()
+        self.flight.hold_yaw = float(vehicles.euler()[index, 2])
+        self.events: list[Event] = []
+        self.estimate_ready = False
+        self.origin_locked = False
+        self.home_set = False
+        self.params: dict[str, Param] = self.default_params()
+        self.mode = self.initial_mode()
+        self.setpoints_received = 0
+        self.setpoints_rejected = 0
+        # the current uninterrupted setpoint stream (gaps <= 0.5 s): first and last arrival
+        self._stream_start = -math.inf
+        self._stream_last = -math.inf
+
+    # ---- flavour hooks -------------------------------------------------
+    def default_control_params(self) -> ControlParams:
+        return ControlParams()
+
+    def default_params(self) -> dict[str, Param]:
+        return {}
+
+    def initial_mode(self) -> int:
+        raise NotImplementedError
+
+    def mode_name(self) -> str:
+        raise NotImplementedError
+
+    def mode_behaviour(self) -> str:
+        """One of "manual", "hold", "guided", "land", "takeoff"."""
+        raise NotImplementedError
+
+    def set_mode(self, t: float, custom_mode: int) -> int:
+        """Switch flight mode; returns a MAV_RESULT."""
+        raise NotImplementedError
+
+    def heartbeat_base_mode(self) -> int:
+        raise NotImplementedError
+
+    # ---- state seen by telemetry ------------------------------------------
+    @property
+    def armed(self) -> bool:
+        return self.flight.armed
+
+    @property
+    def landed(self) -> bool:
+        return bool(self.v.landed[self.i])
+
+    @property
+    def local_position(self) -> np.ndarray:
+        """Position in the vehicle's local NED frame, m."""
+        return self.v.pos[self.i] - self.origin
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """Velocity, NED, m/s."""
+        return self.v.vel[self.i].copy()
+
+    @property
+    def setpoint(self) -> Setpoint | None:
+        return self.flight.setpoint
+
+    def landed_state(self) -> int:
+        """MAV_LANDED_STATE_*."""
+        if self.landed and not self.flight.taking_off:
+            return mavlink.MAV_LANDED_STATE_ON_GROUND
+        if self.flight.taking_off:
+            return mavlink.MAV_LANDED_STATE_TAKEOFF
+        if self.flight.landing:
+            return mavlink.MAV_LANDED_STATE_LANDING
+        return mavlink.MAV_LANDED_STATE_IN_AIR
+
+    def system_status(self) -> int:
+        if self.armed and not (self.landed and not self.flight.taking_off):
+            return mavlink.MAV_STATE_ACTIVE
+        return mavlink.MAV_STATE_STANDBY
+
+    def text(self, severity: int, text: str) -> None:
+        self.events.append(StatusText(severity, text))
+
+    # ---- commands ----------------------------------------------------------
+    def prearm_failure(self, t: float) -> str | None:
+        """Why arming is refused now, or None."""
+        if not self.estimate_ready:
+            return "PreArm: Need Position Estimate"
+        return None
+
+    def arm(self, t: float, arm: bool, force: bool = False) -> int:
+        """MAV_CMD_COMPONENT_ARM_DISARM: returns a MAV_RESULT."""
+        f = self.flight
+        if arm:
+            if f.armed:
+                return ACCEPTED
+            why = None if force else self.prearm_failure(t)
+            if why is not None:
+                self.text(mavlink.MAV_SEVERITY_CRITICAL, why)
+                return FAILED
+            f.armed = True
+            f.armed_at = t
+            f.landed_since = t
+            f.hold_pos = self.v.pos[self.i].copy()
+            f.hold_yaw = float(self.v.euler()[self.i, 2])
+            self._set_home(t)
+            return ACCEPTED
+        if not f.armed:
+            return ACCEPTED
+        if not self.landed and not force:
+            self.text(mavlink.MAV_SEVERITY_CRITICAL, "Disarm: vehicle is flying (force with 21196)")
+            return FAILED
+        self._disarm(t, "Disarming motors")
+        return ACCEPTED
+
+    def _disarm(self, t: float, why: str) -> None:
+        f = self.flight
+        f.armed = False
+        f.taking_off = False
+        f.landing = False
+        self.text(mavlink.MAV_SEVERITY_INFO, why)
+
+    def _set_home(self, t: float) -> None:
+        self.home = self.v.pos[self.i].copy()
+        self.home_set = True
+        self.events.append(HomeSet())
+
+    def takeoff(self, t: float, altitude: float) -> int:
+        """Climb to ``altitude`` m above home. Returns a MAV_RESULT."""
+        f = self.flight
+        if not f.armed or not self.landed or not math.isfinite(altitude) or altitude <= 0:
+            return FAILED
+        f.taking_off = True
+        f.landing = False
+        f.takeoff_z = self.home[2] - altitude
+        f.hold_pos = self.v.pos[self.i].copy()
+        f.hold_pos[2] = f.takeoff_z
+        f.setpoint = None
+        return ACCEPTED
+
+    def start_land(self, t: float) -> None:
+        f = self.flight
+        f.landing = True
+        f.taking_off = False
+        f.hold_pos = self.v.pos[self.i].copy()
+
+    #: Hold by flying to a braking point in position mode (PX4) rather than by
+    #: braking the shaped velocity reference to zero (ArduCopter).
+    hold_by_position = False
+
+    def hold_here(self) -> None:
+        """Brake and hold where the vehicle can stop."""
+        f = self.flight
+        pos = self.v.pos[self.i]
+        vel = self.v.vel[self.i]
+        a = max(self.control_params.accel_max_xy, 0.5)
+        f.hold_pos = pos + vel * np.linalg.norm(vel) / (2.0 * a)
+        f.hold_pos[2] = pos[2]
+        f.hold_yaw = float(self.v.euler()[self.i, 2])
+        f.setpoint = None
+        self.v.mode[self.i] |= C.RESET_REF
+
+    def set_gps_origin(self, t: float, origin_world: np.ndarray) -> bool:
+        """SET_GPS_GLOBAL_ORIGIN: honoured only before the estimate is ready."""
+        if self.origin_locked:
+            return False
+        self.origin = np.asarray(origin_world, dtype=float).copy()
+        return True
+
+    # ---- setpoints -----------------------------------------------------------
+    def accepts_setpoints(self) -> bool:
+        """Whether setpoints are stored now (they are flown only in the guided behaviour)."""
+        return True
+
+    def position_target(
+        self,
+        t: float,
+        frame: int,
+        type_mask: int,
+        pos: tuple[float, float, float],
+        vel: tuple[float, float, float],
+        acc: tuple[float, float, float],
+        yaw: float,
+        yaw_rate: float,
+    ) -> bool:
+        """SET_POSITION_TARGET_LOCAL_NED; returns False if refused (counted by the caller)."""
+        if frame not in SUPPORTED_FRAMES or not self.accepts_setpoints():
+            self.setpoints_rejected += 1
+            return False
+        use_pos = type_mask & _IGNORE_POS != _IGNORE_POS
+        use_vel = type_mask & _IGNORE_VEL != _IGNORE_VEL
+        use_acc = type_mask & _IGNORE_ACC != _IGNORE_ACC
+        use_yaw = not type_mask & _IGNORE_YAW
+        use_rate = not type_mask & _IGNORE_YAW_RATE
+        values = [
+            *(pos if use_pos else ()),
+            *(vel if use_vel else ()),
+            *(acc if use_acc else ()),
+            *((yaw,) if use_yaw else ()),
+            *((yaw_rate,) if use_rate else ()),
+        ]
+        if not (use_pos or use_vel or use_acc) or not all(math.isfinite(x) for x in values):
+            self.setpoints_rejected += 1
+            return False
+        p = np.array(pos, dtype=float)
+        v = np.array(vel, dtype=float)
+        a = np.array(acc, dtype=float)
+        if (
+            (use_pos and np.abs(p).max() > MAX_SETPOINT_DISTANCE)
+            or (use_vel and np.linalg.norm(v) > MAX_SETPOINT_SPEED)
+            or (use_acc and np.linalg.norm(a) > MAX_SETPOINT_ACCEL)
+            or (use_rate and abs(yaw_rate) > MAX_SETPOINT_YAW_RATE)
+        ):
+            self.setpoints_rejected += 1
+            return False
+        yaw_now = float(self.v.euler()[self.i, 2])
+        body = frame in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED)
+        if body:
+            c, s = math.cos(yaw_now), math.sin(yaw_now)
+            rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            p, v, a = rot @ p, rot @ v, rot @ a
+        if frame == mavlink.MAV_FRAME_LOCAL_NED:
+            world_pos = p + self.origin
+        else:
+            world_pos = p + self.v.pos[self.i]
+        yaw_target = None
+        if use_yaw:
+            yaw_target = yaw + yaw_now if body else yaw
+        self.flight.setpoint = Setpoint(
+            t=t,
+            pos=world_pos if use_pos else None,
+            vel=v if use_vel else None,
+            acc=a if use_acc else None,
+            yaw=yaw_target,
+            yaw_rate=yaw_rate if use_rate and not use_yaw else None,
+            type_mask=type_mask,
+            local=(*pos, *vel, *acc, yaw, yaw_rate),
+        )
+        self.setpoints_received += 1
+        if t - self._stream_last > 0.5:
+            self._stream_start = t
+        self._stream_last = t
+        if self.flight.taking_off:
+            self.flight.taking_off = False  # a new guided target ends the takeoff
+        return True
+
+    def streamed_for(self, t: float) -> float:
+        """How long setpoints have streamed without a gap over 0.5 s, up to t (0 if stopped)."""
+        if t - self._stream_last > 0.5:
+            return 0.0
+        return self._stream_last - self._stream_start
+
+    def setpoint_stale(self, t: float) -> bool:
+        """Whether the current setpoint has timed out (flavour rule)."""
+        return False
+
+    def update_setpoint_watchdog(self, t: float) -> None:
+        """Flavour hook run every frame before the controller row is written."""
+
+    # ---- the frame update -------------------------------------------------------
+    def update(self, t: float, dt: float) -> None:
+        """Advance mode logic by a frame of ``dt`` s ending at ``t``; writes the vehicle's row."""
+        if not self.estimate_ready and t >= self.options.estimate_delay:
+            self.estimate_ready = True
+            self.origin_locked = True
+            self.events.append(OriginSet())
+            self.text(mavlink.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS")
+        self.update_setpoint_watchdog(t)
+        f = self.flight
+        landed = self.landed
+        if f.armed:
+            if landed and not f.taking_off:
+                if f.landed_since is None:
+                    f.landed_since = t
+            else:
+                f.landed_since = None
+            if f.taking_off and not landed and self.v.pos[self.i, 2] <= f.takeoff_z + 0.05:
+                self.takeoff_complete(t)
+            self.check_auto_disarm(t)
+        self._write_row(t, dt)
+
+    def takeoff_complete(self, t: float) -> None:
+        f = self.flight
+        f.taking_off = False
+        f.hold_yaw = float(self.v.euler()[self.i, 2])
+
+    def check_auto_disarm(self, t: float) -> None:
+        f = self.flight
+        if f.landed_since is None:
+            return
+        if f.landing and t - f.landed_since >= self.land_disarm_delay():
+            self._disarm(t, "Landed: disarming")
+        elif not f.landing and t - f.landed_since >= self.disarm_delay():
+            self._disarm(t, "Disarming: not flown after arming")
+
+    def disarm_delay(self) -> float:
+        return 10.0
+
+    def land_disarm_delay(self) -> float:
+        return 1.0
+
+    def land_speed(self) -> float:
+        return 0.5
+
+    def yaw_free(self, sp: Setpoint) -> tuple[float | None, float | None]:
+        """Yaw target and yaw rate when a setpoint gives neither (flavour rule)."""
+        return self.flight.hold_yaw, None
+
+    def _write_row(self, t: float, dt: float) -> None:
+        f = self.flight
+        i = self.i
+        row = self.v.setpoint[i]
+        bits = int(self.v.mode[i]) & C.RESET_REF
+        if not f.armed:
+            self.v.mode[i] = bits
+            return
+        behaviour = self.mode_behaviour()
+        if f.taking_off:
+            behaviour = "takeoff"
+        elif f.landing:
+            behaviour = "land"
+        wants_air = behaviour in ("takeoff",) or (
+            behaviour == "guided" and self.can_leave_ground_on_setpoints()
+        )
+        if self.landed and not wants_air:
+            self.v.mode[i] = bits | C.ARMED
+            row[C.SP_POS] = self.v.pos[i]
+            row[C.SP_VEL] = 0.0
+            row[C.SP_ACC] = 0.0
+            return
+        bits |= C.ARMED | C.FLY
+        row[C.SP_ACC] = 0.0
+        row[C.SP_YAW] = f.hold_yaw
+        if behaviour == "takeoff":
+            row[C.SP_POS] = f.hold_pos
+            row[C.SP_VEL] = 0.0
+            bits |= C.POS_Z
+        elif behaviour == "land":
+            row[C.SP_VEL] = (0.0, 0.0, self.land_speed())
+            row[C.SP_POS] = f.hold_pos
+            bits |= C.POS_XY
+        elif behaviour == "guided" and f.setpoint is not None and not self.setpoint_stale(t):
+            bits |= self._write_setpoint(f.setpoint, row, dt)
+        elif self.hold_by_position:  # hold, manual (no sticks), guided without a setpoint
+            row[C.SP_POS] = f.hold_pos
+            row[C.SP_VEL] = 0.0
+            bits |= C.POS_XY | C.POS_Z
+        else:
+            row[C.SP_VEL] = 0.0
+        self.v.mode[i] = bits
+
+    def can_leave_ground_on_setpoints(self) -> bool:
+        """Whether setpoints alone can lift the vehicle off (PX4 offboard: yes)."""
+        return False
+
+    def _write_setpoint(self, sp: Setpoint, row: np.ndarray, dt: float) -> int:
+        bits = 0
+        vel = sp.vel if sp.vel is not None else np.zeros(3)
+        if sp.pos is not None:
+            row[C.SP_POS] = sp.pos
+            bits |= C.POS_XY | C.POS_Z
+        elif sp.vel is None and sp.acc is not None:
+            # acceleration only: integrate it into the velocity target
+            vel = row[C.SP_VEL] + sp.acc * dt
+        row[C.SP_VEL] = vel
+        row[C.SP_ACC] = sp.acc if sp.acc is not None else 0.0
+        yaw, rate = (sp.yaw, sp.yaw_rate)
+        if yaw is None and rate is None:
+            yaw, rate = self.yaw_free(sp)
+        if rate is not None:
+            row[C.SP_YAW_RATE] = rate
+            if not int(self.v.mode[self.i]) & C.YAW_RATE:
+                bits |= C.RESET_REF
+            bits |= C.YAW_RATE
+        else:
+            row[C.SP_YAW] = yaw
+            self.flight.hold_yaw = yaw
+        return bits
+
+
+# ---------------------------------------------------------------------------
+class ArduCopter(Autopilot):
+    """ArduCopter 4.x as a GCS meets it (DESIGN's list, measured on SITL)."""
+
+    flavour = "ardupilot"
+    mav_autopilot = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+
+    STABILIZE, ALT_HOLD, AUTO, GUIDED, LOITER, RTL, LAND, POSHOLD, BRAKE = (
+        0,
+        2,
+        3,
+        4,
+        5,
+        6,
+        9,
+        16,
+        17,
+    )
+    MODES: ClassVar[dict[int, str]] = {
+        0: "STABILIZE",
+        2: "ALT_HOLD",
+        4: "GUIDED",
+        5: "LOITER",
+        9: "LAND",
+        16: "POSHOLD",
+        17: "BRAKE",
+    }
+    _BEHAVIOUR: ClassVar[dict[int, str]] = {
+        0: "manual",
+        2: "hold",
+        4: "guided",
+        5: "hold",
+        9: "land",
+        16: "hold",
+        17: "hold",
+    }
+    _NEEDS_POSITION = (4, 5, 16, 17)
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._override_done = self.options.mode_override_time <= 0
+
+    def default_params(self) -> dict[str, Param]:
+        i16 = mavlink.MAV_PARAM_TYPE_INT16
+        i8 = mavlink.MAV_PARAM_TYPE_INT8
+        cp = self.control_params
+        return {
+            "SYSID_THISMAV": Param(self.sysid, i16, writable=False),
+            "GUID_TIMEOUT": Param(3.0),
+            "DISARM_DELAY": Param(10, i8),
+            "LAND_SPEED": Param(50, i16),
+            "WPNAV_SPEED": Param(cp.speed_max_xy * 100),
+            "WPNAV_SPEED_UP": Param(cp.speed_max_up * 100),
+            "WPNAV_SPEED_DN": Param(cp.speed_max_down * 100),
+            "WPNAV_ACCEL": Param(cp.accel_max_xy * 100),
+            "PSC_JERK_XY": Param(cp.jerk_max_xy),
+            "ANGLE_MAX": Param(round(math.degrees(cp.tilt_max) * 100), i16),
+            "FRAME_CLASS": Param(1, i8, writable=False),
+            "FRAME_TYPE": Param(1 if self.v.frames[self.i] == "x" else 0, i8, writable=False),
+            "ARMING_CHECK": Param(1, i16),
+        }
+
+    def initial_mode(self) -> int:
+        return self.STABILIZE
+
+    def mode_name(self) -> str:
+        return self.MODES.get(self.mode, str(self.mode))
+
+    def mode_behaviour(self) -> str:
+        return self._BEHAVIOUR[self.mode]
+
+    def set_mode(self, t: float, custom_mode: int) -> int:
+        if custom_mode not in self.MODES:
+            self.text(
+                mavlink.MAV_SEVERITY_WARNING,
+                f"Flight mode change failed: unknown mode {custom_mode}",
+            )
+            return FAILED
+        # disarmed, ArduCopter lets any mode in (the arming checks catch it later)
+        if self.armed and custom_mode in self._NEEDS_POSITION and not self.estimate_ready:
+            self.text(
+                mavlink.MAV_SEVERITY_WARNING,
+                f"Mode change to {self.MODES[custom_mode]} failed: requires position",
+            )
+            return FAILED
+        self._enter(t, custom_mode)
+        return ACCEPTED
+
+    def _enter(self, t: float, custom_mode: int) -> None:
+        old = self.mode
+        self.mode = custom_mode
+        f = self.flight
+        if custom_mode == self.LAND:
+            if self.armed and not self.landed:
+                self.start_land(t)
+        else:
+            f.landing = False
+        if custom_mode != old and custom_mode != self.GUIDED:
+            f.taking_off = False
+        if old != custom_mode:
+            self.hold_here()
+
+    def update(self, t: float, dt: float) -> None:
+        if not self._override_done and t >= self.options.mode_override_time:
+            self._override_done = True
+            if self.mode != self.STABILIZE:
+                self._enter(t, self.STABILIZE)  # the initial flight mode wins
+        super().update(t, dt)
+
+    def accepts_setpoints(self) -> bool:
+        return self.mode == self.GUIDED and self.armed
+
+    def setpoint_stale(self, t: float) -> bool:
+        sp = self.flight.setpoint
+        if sp is None:
+            return True
+        if sp.pos is not None:
+            return False  # position targets do not time out
+        return t - sp.t > self.params["GUID_TIMEOUT"].value
+
+    def takeoff(self, t: float, altitude: float) -> int:
+        if self.mode != self.GUIDED:
+            return FAILED
+        return super().takeoff(t, altitude)
+
+    def heartbeat_base_mode(self) -> int:
+        base = (
+            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+            | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        )
+        if self.mode in (self.GUIDED, self.LOITER, self.POSHOLD, self.BRAKE):
+            base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+        if self.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        return base
+
+    def disarm_delay(self) -> float:
+        return float(self.params["DISARM_DELAY"].value)
+
+    def land_speed(self) -> float:
+        return self.params["LAND_SPEED"].value / 100.0
+
+    def yaw_free(self, sp: Setpoint) -> tuple[float | None, float | None]:
+        # ArduCopter with the yaw bits ignored turns the nose to the direction of travel
+        v = sp.vel
+        if v is not None and math.hypot(v[0], v[1]) > 0.5:
+            return math.atan2(v[1], v[0]), None
+        return self.flight.hold_yaw, None
+
+
+# ---------------------------------------------------------------------------
+def px4_mode(main: int, sub: int = 0) -> int:
+    """PX4 custom_mode: main mode in byte 2, sub mode in byte 3."""
+    return (main << 16) | (sub << 24)
+
+
+class PX4(Autopilot):
+    """PX4 1.14 as a GCS meets it: OFFBOARD needs a setpoint stream and fails safe to hold."""
+
+    flavour = "px4"
+    mav_autopilot = mavlink.MAV_AUTOPILOT_PX4
+    hold_by_position = True
+
+    MANUAL = px4_mode(1)
+    ALTCTL = px4_mode(2)
+    POSCTL = px4_mode(3)
+    AUTO_TAKEOFF = px4_mode(4, 2)
+    AUTO_LOITER = px4_mode(4, 3)
+    AUTO_LAND = px4_mode(4, 6)
+    OFFBOARD = px4_mode(6)
+    STABILIZED = px4_mode(7)
+    MODES: ClassVar[dict[int, str]] = {
+        MANUAL: "MANUAL",
+        ALTCTL: "ALTCTL",
+        POSCTL: "POSCTL",
+        AUTO_TAKEOFF: "AUTO.TAKEOFF",
+        AUTO_LOITER: "AUTO.LOITER",
+        AUTO_LAND: "AUTO.LAND",
+        OFFBOARD: "OFFBOARD",
+        STABILIZED: "STABILIZED",
+    }
+    _BEHAVIOUR: ClassVar[dict[int, str]] = {
+        MANUAL: "manual",
+        STABILIZED: "manual",
+        ALTCTL: "hold",
+        POSCTL: "hold",
+        AUTO_LOITER: "hold",
+        AUTO_TAKEOFF: "takeoff",
+        AUTO_LAND: "land",
+        OFFBOARD: "guided",
+    }
+    _NEEDS_POSITION = (POSCTL, AUTO_LOITER, AUTO_TAKEOFF, AUTO_LAND, OFFBOARD)
+
+    def default_control_params(self) -> ControlParams:
+        # offboard velocity setpoints go straight into the velocity loop
+        return ControlParams(
+            jerk_max_xy=0.0, jerk_max_z=0.0, accel_max_xy=3.0, speed_max_up=3.0, speed_max_down=1.0
+        )
+
+    def default_params(self) -> dict[str, Param]:
+        i32 = mavlink.MAV_PARAM_TYPE_INT32
+        cp = self.control_params
+        return {
+            "MAV_SYS_ID": Param(self.sysid, i32, writable=False),
+            "COM_OF_LOSS_T": Param(1.0),
+            "COM_OBL_RC_ACT": Param(0, i32),
+            "COM_DISARM_PRFLT": Param(10.0),
+            "COM_DISARM_LAND": Param(2.0),
+            "MIS_TAKEOFF_ALT": Param(2.5),
+            "MPC_XY_VEL_MAX": Param(cp.speed_max_xy),
+            "MPC_Z_VEL_MAX_UP": Param(cp.speed_max_up),
+            "MPC_ACC_HOR": Param(cp.accel_max_xy),
+            "MPC_LAND_SPEED": Param(0.7),
+            "CAL_ACC0_ID": Param(1311244, i32, writable=False),
+        }
+
+    def initial_mode(self) -> int:
+        return self.POSCTL
+
+    def prearm_failure(self, t: float) -> str | None:
+        if not self.estimate_ready:
+            return "Arming denied: Resolve system health failures first"
+        return None
+
+    def mode_name(self) -> str:
+        return self.MODES.get(self.mode, hex(self.mode))
+
+    def mode_behaviour(self) -> str:
+        return self._BEHAVIOUR[self.mode]
+
+    def offboard_signal(self, t: float) -> bool:
+        """Whether setpoints have streamed at >= 2 Hz for about offboard_prestream s up to t."""
+        return self.streamed_for(t) >= 0.9 * self.options.offboard_prestream
+
+    def set_mode(self, t: float, custom_mode: int) -> int:
+        if custom_mode not in self.MODES:
+            return UNSUPPORTED
+        if custom_mode in self._NEEDS_POSITION and not self.estimate_ready:
+            self.text(
+                mavlink.MAV_SEVERITY_CRITICAL, "Switching to mode failed: no position estimate"
+            )
+            return DENIED
+        if custom_mode == self.OFFBOARD and not self.offboard_signal(t):
+            self.text(
+                mavlink.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available"
+            )
+            return DENIED
+        if custom_mode == self.AUTO_TAKEOFF:
+            return self.takeoff(t, self.params["MIS_TAKEOFF_ALT"].value)
+        self._enter(t, custom_mode)
+        return ACCEPTED
+
+    def _enter(self, t: float, custom_mode: int) -> None:
+        old = self.mode
+        self.mode = custom_mode
+        f = self.flight
+        if custom_mode == self.AUTO_LAND:
+            if self.armed and not self.landed:
+                self.start_land(t)
+        else:
+            f.landing = False
+        if custom_mode != self.AUTO_TAKEOFF:
+            f.taking_off = False
+        if old != custom_mode and custom_mode != self.OFFBOARD:
+            self.hold_here()
+        if custom_mode == self.OFFBOARD:
+            self.v.mode[self.i] |= C.RESET_REF
+
+    def takeoff(self, t: float, altitude: float) -> int:
+        result = super().takeoff(t, altitude)
+        if result == ACCEPTED:
+            self.mode = self.AUTO_TAKEOFF
+        return result
+
+    def takeoff_complete(self, t: float) -> None:
+        super().takeoff_complete(t)
+        self._enter(t, self.AUTO_LOITER)
+
+    def update_setpoint_watchdog(self, t: float) -> None:
+        if self.mode != self.OFFBOARD:
+            return
+        sp = self.flight.setpoint
+        if sp is None or t - sp.t > self.params["COM_OF_LOSS_T"].value:
+            self.text(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe activated: no offboard")
+            self._enter(t, self.POSCTL)
+
+    def can_leave_ground_on_setpoints(self) -> bool:
+        sp = self.flight.setpoint
+        if sp is None:
+            return False
+        if sp.pos is not None:
+            return sp.pos[2] < self.v.pos[self.i, 2] - 0.1
+        return sp.vel is not None and sp.vel[2] < -0.1
+
+    def heartbeat_base_mode(self) -> int:
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.mode in (self.MANUAL, self.STABILIZED, self.ALTCTL, self.POSCTL):
+            base |= mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        base |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if self.mode in (self.POSCTL, self.OFFBOARD) or self.mode >> 16 & 0xFF == 4:
+            base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+        if self.mode >> 16 & 0xFF == 4:
+            base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+        if self.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        return base
+
+    def disarm_delay(self) -> float:
+        return float(self.params["COM_DISARM_PRFLT"].value)
+
+    def land_disarm_delay(self) -> float:
+        return float(self.params["COM_DISARM_LAND"].value)
+
+    def land_speed(self) -> float:
+        return float(self.params["MPC_LAND_SPEED"].value)
+
+
+FLAVOURS: dict[str, type[Autopilot]] = {"ardupilot": ArduCopter, "px4": PX4}

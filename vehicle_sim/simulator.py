@@ -1,0 +1,213 @@
+"""N simulated vehicles on one clock: physics, autopilots and MAVLink endpoints together.
+
+The simulator advances in frames of 10 ms of simulation time: every
+autopilot updates its vehicle's setpoint row, the physics and inner loops
+run 10 steps of 1 ms, and every endpoint emits the telemetry due. Datagrams
+from a ground station are delivered between frames, at the current
+simulation time.
+
+``Simulator.advance_to`` and ``Simulator.deliver`` are all an in-process
+driver needs (the offline runner uses them). ``Simulator.run`` is the live
+driver: real UDP sockets and the wall clock times ``speedup``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from mission.connection import Connection
+from mission.geo import Geodetic
+from vehicle_sim.autopilot import FLAVOURS, Autopilot, Options
+from vehicle_sim.endpoint import Endpoint, VehicleSocket
+from vehicle_sim.vehicles import Vehicles
+
+FRAME_DT = 0.01  # s of simulation time per frame
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One simulated vehicle: where it boots and how it talks.
+
+    ``ground`` is its boot point in the world frame (NED m, on the ground:
+    down = 0); ``origin`` is where its EKF origin is in that frame (default:
+    its boot point, like a SITL instance).
+    """
+
+    sysid: int
+    ground: tuple[float, float, float]
+    flavour: str = "ardupilot"
+    frame: str = "x"
+    yaw: float = 0.0
+    origin: tuple[float, float, float] | None = None
+    connection: Connection | None = None
+
+
+class Simulator:
+    """N vehicles in one process, stepped together."""
+
+    def __init__(
+        self,
+        specs: Sequence[VehicleSpec],
+        reference: Geodetic,
+        *,
+        options: Options | None = None,
+        physics_dt: float = 0.001,
+        epoch: float = 0.0,
+    ) -> None:
+        if not specs:
+            raise ValueError("no vehicles to simulate")
+        sysids = [s.sysid for s in specs]
+        if len(set(sysids)) != len(sysids):
+            raise ValueError(f"duplicate sysids in {sysids}")
+        for s in specs:
+            if s.flavour not in FLAVOURS:
+                raise ValueError(
+                    f"unknown flavour {s.flavour!r}: expected one of {sorted(FLAVOURS)}"
+                )
+        self.specs = tuple(specs)
+        self.reference = reference
+        self.steps_per_frame = round(FRAME_DT / physics_dt)
+        if abs(self.steps_per_frame * physics_dt - FRAME_DT) > 1e-12:
+            raise ValueError(f"physics step {physics_dt} s does not divide the {FRAME_DT} s frame")
+        ground = np.array([s.ground for s in specs], dtype=float)
+        self.vehicles = Vehicles(
+            ground,
+            np.array([s.yaw for s in specs]),
+            frames=[s.frame for s in specs],
+            dt=physics_dt,
+        )
+        self.autopilots: list[Autopilot] = []
+        self.endpoints: list[Endpoint] = []
+        for i, s in enumerate(specs):
+            origin = np.array(s.origin if s.origin is not None else s.ground, dtype=float)
+            ap = FLAVOURS[s.flavour](self.vehicles, i, s.sysid, origin, options)
+            self.autopilots.append(ap)
+            self.endpoints.append(Endpoint(ap, reference, epoch=epoch))
+        self.t = 0.0
+        self._frames = 0
+
+    @property
+    def n(self) -> int:
+        return len(self.specs)
+
+    def advance_to(self, t: float) -> list[tuple[int, bytes]]:
+        """Run whole frames up to simulation time ``t``; returns (vehicle index, frame) to send."""
+        out: list[tuple[int, bytes]] = []
+        while (self._frames + 1) * FRAME_DT <= t + 1e-9:
+            out.extend(self.step_frame())
+        return out
+
+    def step_frame(self) -> list[tuple[int, bytes]]:
+        """One 10 ms frame: autopilots, physics, telemetry."""
+        t_next = (self._frames + 1) * FRAME_DT
+        for ap in self.autopilots:
+            ap.update(self.t, FRAME_DT)
+        self.vehicles.step(self.steps_per_frame)
+        self._frames += 1
+        self.t = t_next
+        out: list[tuple[int, bytes]] = []
+        for i, ep in enumerate(self.endpoints):
+            out.extend((i, frame) for frame in ep.poll(self.t))
+        return out
+
+    def deliver(self, index: int, data: bytes) -> tuple[list[bytes], bool]:
+        """Hand vehicle ``index`` a datagram now; returns its replies, and if it held MAVLink."""
+        ep = self.endpoints[index]
+        before = ep.counters.packets
+        replies = ep.receive(data, self.t)
+        return replies, ep.counters.packets > before
+
+    def index_of(self, sysid: int) -> int:
+        return next(i for i, s in enumerate(self.specs) if s.sysid == sysid)
+
+    async def run(
+        self,
+        speedup: float = 1.0,
+        stop: asyncio.Event | None = None,
+        duration: float | None = None,
+    ) -> None:
+        """Fly live over UDP at ``speedup`` x real time until ``stop`` is set or ``duration`` s."""
+        if not speedup > 0:
+            raise ValueError(f"speedup must be positive, got {speedup}")
+        stop = stop or asyncio.Event()
+        sockets: list[VehicleSocket] = []
+        try:
+            for i, spec in enumerate(self.specs):
+                if spec.connection is None:
+                    raise ValueError(f"vehicle {spec.sysid} has no connection")
+                sock = VehicleSocket(spec.connection, lambda data, i=i: self.deliver(i, data))
+                sockets.append(await sock.open())
+            wall0 = time.monotonic() - self.t / speedup
+            while not stop.is_set():
+                now = (time.monotonic() - wall0) * speedup
+                if duration is not None and now >= duration:
+                    break
+                for i, frame in self.advance_to(now):
+                    sockets[i].send([frame])
+                next_frame = (self._frames + 1) * FRAME_DT
+                delay = max(0.0, next_frame / speedup - (time.monotonic() - wall0))
+                await asyncio.sleep(delay)
+        finally:
+            for sock in sockets:
+                sock.close()
+
+
+def spread_connections(connection: Connection, n: int) -> list[Connection]:
+    """One connection per vehicle from one string: ``udpout`` is shared (each
+    vehicle sends from its own socket, like SITL instances all sending to one
+    GCS port); ``udpin`` gives vehicle i the port PORT + i."""
+    if connection.kind == "udpin":
+        return [
+            Connection("udpin", host=connection.host, port=connection.port + i) for i in range(n)
+        ]
+    return [connection] * n
+
+
+def line_specs(
+    count: int, sysid: int, flavour: str, frame: str, connection: Connection
+) -> list[VehicleSpec]:
+    """``count`` vehicles 2 m apart on an east-west line, sysids sysid, sysid+1, ..."""
+    conns = spread_connections(connection, count)
+    return [
+        VehicleSpec(sysid + i, (0.0, 2.0 * i, 0.0), flavour, frame, connection=conns[i])
+        for i in range(count)
+    ]
+
+
+def mission_specs(mission, connection: Connection | None, flavour: str | None) -> list[VehicleSpec]:
+    """The vehicles of a mission (mission.model.Mission), on the ground below their starts.
+
+    A vehicle's link: ``connection`` when given (spread as above), else the
+    mirror of its own ``connection`` in the mission, else the mirror of the
+    mission's first GCS link. ``flavour``, when given, overrides the mission's.
+    """
+    from mission.connection import parse_connection
+
+    vehicles = mission.vehicles
+    spread = spread_connections(connection, len(vehicles)) if connection is not None else None
+    default = parse_connection(mission.gcs.links[0]).mirrored()
+    specs = []
+    for i, v in enumerate(vehicles):
+        start = v.start if v.start is not None else (0.0, 2.0 * i, -3.0)
+        if spread is not None:
+            conn = spread[i]
+        elif v.connection is not None:
+            conn = parse_connection(v.connection).mirrored()
+        else:
+            conn = default
+        specs.append(
+            VehicleSpec(
+                v.sysid,
+                (start[0], start[1], 0.0),
+                flavour or v.flavour,
+                v.frame,
+                origin=v.origin,
+                connection=conn,
+            )
+        )
+    return specs
