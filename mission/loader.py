@@ -46,6 +46,7 @@ from mission.model import (
     Vec3,
     Vehicle,
 )
+from mission.profile import LeaderProfile, ProfileError
 
 __all__ = [
     "LEADER_MODES",
@@ -80,12 +81,11 @@ _SEGMENT_KEYS = {
     "hold": ("type", "duration", "label"),
     "constant": ("type", "duration", "velocity", "label"),
     "accelerate": ("type", "duration", "forward", "right", "label"),
-    "turn": ("type", "duration", "rate", "radius", "direction", "label"),
+    "turn": ("type", "duration", "rate", "radius", "direction", "ramp", "label"),
 }
 _GCS_KEYS = ("links", "sysid", "rate", "telemetry_rate", "stale_timeout", "connect_timeout")
 
 #: Leader speeds below this are "stopped" for the profile checks, m/s.
-_STOPPED = 1e-6
 
 T = TypeVar("T")
 
@@ -852,6 +852,9 @@ def _segment(errs: _Errors, item: object, prefix: str) -> Segment | None:
             )  # fmt: skip
         return Segment(kind, duration, accel=(forward, right), label=label)
     # turn
+    ramp = m.read("ramp", _num(ge=0, unit="s"), 0.0)
+    if ramp > duration / 2 and not errs.failed(m.key("ramp")):
+        errs.add(m.key("ramp"), f"must be at most half the duration ({_fmt(duration / 2)} s)")
     has_rate, has_radius = m.has("rate"), m.has("radius")
     if has_rate == has_radius:
         errs.add(
@@ -873,61 +876,31 @@ def _segment(errs: _Errors, item: object, prefix: str) -> Segment | None:
         if rate == 0 and not errs.failed(m.key("rate")):
             errs.add(m.key("rate"), "must not be 0 (use a constant segment to fly straight)")
         return Segment(
-            kind, duration, rate=math.radians(rate),
+            kind, duration, rate=math.radians(rate), ramp=ramp,
             direction="right" if rate >= 0 else "left", label=label or "turn",
         )  # fmt: skip
     radius = m.read("radius", _num(gt=0, unit="m"), 1.0)
     direction = m.read("direction", _choice(TURN_DIRECTIONS), "right")
-    return Segment(kind, duration, radius=radius, direction=direction, label=label or "turn")
+    return Segment(
+        kind, duration, radius=radius, direction=direction, ramp=ramp, label=label or "turn"
+    )
 
 
 def _check_profile(
     errs: _Errors, heading: float, segments: Sequence[Segment], max_speed: float | None
 ) -> None:
-    """Walk the scripted profile: radius turns need a moving leader; followers must keep up.
-
-    Velocity (forward, right) of a segment is in the course frame at its
-    start: forward along the leader's ground velocity, or along its last
-    course (initially ``heading``) when it is stopped.
-    """
-    course = heading
-    vn = ve = 0.0
-    for i, seg in enumerate(segments):
-        key = f"leader.segments[{i}]"
-        c, s = math.cos(course), math.sin(course)
-        if seg.kind == "hold":
-            vn = ve = 0.0
-        elif seg.kind == "constant" and seg.velocity is not None:
-            f, r = seg.velocity
-            vn, ve = c * f - s * r, s * f + c * r
-        elif seg.kind == "accelerate":
-            f, r = seg.accel
-            vn += (c * f - s * r) * seg.duration
-            ve += (s * f + c * r) * seg.duration
-        elif seg.kind == "turn":
-            speed = math.hypot(vn, ve)
-            if seg.rate is not None:
-                rate = seg.rate
-            elif speed < _STOPPED:
-                errs.add(
-                    key,
-                    "a turn given by radius needs a moving leader, but the leader is stopped "
-                    "at the start of this segment; give rate (deg/s) or a velocity first",
-                )
-                return
-            else:
-                assert seg.radius is not None
-                rate = speed / seg.radius * (1.0 if seg.direction == "right" else -1.0)
-            turn = rate * seg.duration
-            ct, st = math.cos(turn), math.sin(turn)
-            vn, ve = ct * vn - st * ve, st * vn + ct * ve
-            if speed < _STOPPED:
-                course += turn
-        speed = math.hypot(vn, ve)
-        if speed >= _STOPPED:
-            course = math.atan2(ve, vn)
-        if not _check_speed(errs, key, speed, max_speed):
-            return
+    """Fly the profile on paper: radius turns need a moving leader; followers must keep up."""
+    try:
+        profile = LeaderProfile(Leader(heading=heading, segments=tuple(segments)))
+    except ProfileError as err:
+        errs.add(
+            f"leader.segments[{err.segment}]",
+            "a turn given by radius needs a moving leader, but the leader is stopped "
+            "at the start of this segment; give rate (deg/s) or a velocity first",
+        )
+        return
+    speed, index = profile.max_speed()
+    _check_speed(errs, f"leader.segments[{index}]", speed, max_speed)
 
 
 def _check_speed(errs: _Errors, key: str, speed: float, max_speed: float | None) -> bool:

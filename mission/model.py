@@ -101,7 +101,7 @@ class Formation:
     #: ... and frozen below this one (hysteresis), m/s.
     course_freeze_speed: float = 0.5
     #: Time constant of the course-rate and acceleration estimates, s.
-    estimate_tau: float = 0.3
+    estimate_tau: float = 0.15
     #: Send the slot's acceleration as SET_POSITION_TARGET acceleration
     #: feedforward (DESIGN law item 7).
     accel_feedforward: bool = True
@@ -123,7 +123,8 @@ class Segment:
     start. ``accelerate``: constant acceleration (forward, right) m/s² in the
     course frame at the segment start. ``turn``: rotate the velocity at
     ``rate`` rad/s (positive = right, clockwise seen from above); given by
-    radius the rate is speed/radius.
+    radius the rate is speed/radius; with ``ramp`` the rate rises and falls
+    linearly over that many seconds at its ends (see mission/profile.py).
     """
 
     kind: str
@@ -134,6 +135,9 @@ class Segment:
     radius: float | None = None
     #: "right" or "left" for a turn given by radius.
     direction: str = "right"
+    #: Turns: seconds over which the turn rate rises from 0 at the start and
+    #: falls back to 0 at the end (0: the rate steps, as in the paper).
+    ramp: float = 0.0
     #: Label used in metrics and plots ("uniform", "accelerate forward", ...).
     label: str = ""
 

@@ -41,14 +41,16 @@ leader:
   mode: scripted
   heading: 0            # deg: the leader sets off north
   # Each segment's (forward, right) is in the course frame at the segment's start.
-  # Total 62 s.
+  # The turn's rate rises over its first 1.5 s and falls over its last 1.5 s
+  # (a real leader cannot step its course rate): 12 deg/s x (16.5 - 1.5) s = 180 deg.
+  # Total 63.5 s.
   segments:
     - {type: constant,   duration: 12, velocity: [1.5, 0], label: uniform}             # 1.5 m/s north
     - {type: accelerate, duration: 6,  forward: 0.15,      label: accelerate forward}  # -> 2.4 m/s
     - {type: constant,   duration: 6,                      label: uniform}
     - {type: accelerate, duration: 5,  right: 0.2,         label: accelerate lateral}  # -> (2.4, 1.0), 2.6 m/s
     - {type: constant,   duration: 5,                      label: uniform}
-    - {type: turn,       duration: 15, rate: 12,           label: turn}                # 180 deg right
+    - {type: turn,       duration: 16.5, rate: 12, ramp: 1.5, label: turn}            # 180 deg right
     - {type: constant,   duration: 4,                      label: uniform}
     - {type: accelerate, duration: 5,  forward: -0.52,     label: decelerate}          # -> 0
     - {type: hold,       duration: 4,                      label: hold}

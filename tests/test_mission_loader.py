@@ -149,7 +149,7 @@ def test_paper_table3_is_table3() -> None:
     assert m.reference is None
     assert m.end_action == "hold"
     assert m.duration is None
-    assert m.flight_duration == 62.0
+    assert m.flight_duration == 63.5
     assert m.formation == Formation(min_spacing=1.0)  # the defaults
     assert m.gcs == Gcs()
     assert m.leader.mode == "scripted"
@@ -160,15 +160,15 @@ def test_paper_table3_is_table3() -> None:
         Segment("constant", 6.0, label="uniform"),
         Segment("accelerate", 5.0, accel=(0.0, 0.2), label="accelerate lateral"),
         Segment("constant", 5.0, label="uniform"),
-        Segment("turn", 15.0, rate=math.radians(12.0), direction="right", label="turn"),
+        Segment("turn", 16.5, rate=math.radians(12.0), direction="right", ramp=1.5, label="turn"),
         Segment("constant", 4.0, label="uniform"),
         Segment("accelerate", 5.0, accel=(-0.52, 0.0), label="decelerate"),
         Segment("hold", 4.0, label="hold"),
     )
-    # The turn is 180 degrees to the right.
+    # The turn is 180 degrees to the right (the ramps at its ends cost one ramp's worth).
     turn = m.leader.segments[5]
     assert turn.rate is not None
-    assert math.degrees(turn.rate * turn.duration) == pytest.approx(180.0)
+    assert math.degrees(turn.rate * (turn.duration - turn.ramp)) == pytest.approx(180.0)
 
 
 def test_sitl_missions_connections() -> None:

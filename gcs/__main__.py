@@ -1,0 +1,113 @@
+"""Command line: ``python -m gcs MISSION`` flies a mission's formation over real links.
+
+Examples::
+
+    python -m gcs mission/paper_table3.yaml
+    python -m gcs mission/paper_table3.yaml --listen udpin:0.0.0.0:14550   # real SITL instances
+    python -m gcs mission/paper_table3.yaml --speedup 5 --tlog runs/flight.tlog
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import signal
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from gcs.station import run_live
+from mission.connection import ConnectionStringError, parse_connection
+from mission.loader import MissionError, load_mission
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m gcs",
+        description=(
+            "Formation ground station: waits for every vehicle of the mission, brings each "
+            "into the air the way its autopilot (ArduPilot or PX4, from its HEARTBEAT) "
+            "wants, flies the followers in formation on the leader with the paper's PI + "
+            "feedforward law, then holds or lands. Ctrl-C (SIGINT) or SIGTERM leave every "
+            "vehicle holding."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("mission", help="mission file (YAML), e.g. mission/paper_table3.yaml")
+    p.add_argument(
+        "--listen",
+        action="append",
+        metavar="URL",
+        help=(
+            "link to the vehicles, replacing the mission's links (repeatable): udpin:HOST:PORT, "
+            "udpout:HOST:PORT, tcp:HOST:PORT (ArduPilot SITL 5760), tcpin:HOST:PORT, DEVICE:BAUD"
+        ),
+    )
+    p.add_argument("--tlog", metavar="PATH", help="record everything received and sent to a .tlog")
+    p.add_argument(
+        "--duration", type=float, metavar="S", help="formation phase length in flight seconds"
+    )
+    p.add_argument(
+        "--speedup",
+        type=float,
+        default=1.0,
+        help="GCS clock speed; must match the vehicles' --speedup",
+    )
+    p.add_argument("--summary", metavar="PATH", help="also write the end-of-flight summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no live status block (log lines only)")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="gcs %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        mission = load_mission(args.mission)
+    except MissionError as err:
+        print(f"gcs: {err}", file=sys.stderr)
+        return 2
+    for url in args.listen or ():
+        try:
+            parse_connection(url)
+        except ConnectionStringError as err:
+            print(f"gcs: --listen: {err}", file=sys.stderr)
+            return 2
+    if args.duration is not None:
+        if not args.duration > 0:
+            print("gcs: --duration must be positive", file=sys.stderr)
+            return 2
+        mission = replace(mission, duration=args.duration)
+    if not args.speedup > 0:
+        print("gcs: --speedup must be positive", file=sys.stderr)
+        return 2
+    summary = asyncio.run(_run(mission, args))
+    if args.summary:
+        Path(args.summary).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.summary).write_text(json.dumps(summary, indent=2))
+    return 0 if summary["phase"] == "done" else 1
+
+
+async def _run(mission, args) -> dict:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    return await run_live(
+        mission,
+        links=args.listen,
+        tlog=args.tlog,
+        speedup=args.speedup,
+        stop=stop,
+        status=None if args.quiet else sys.stdout,
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())

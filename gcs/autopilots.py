@@ -1,0 +1,204 @@
+"""How the ground station speaks to each autopilot flavour.
+
+The flavour comes from the vehicle's HEARTBEAT (``autopilot`` field). Each
+``Dialect`` knows that autopilot's mode numbers, how to ask for a mode, how
+it takes off, and whether it needs setpoints streaming before it accepts
+the setpoint-driven mode:
+
+* **ArduCopter**: GUIDED (4) flies setpoints; takeoff by MAV_CMD_NAV_TAKEOFF
+  with a relative altitude; hold is LOITER (5); LAND (9).
+* **PX4**: OFFBOARD (main mode 6) flies setpoints and is refused unless
+  setpoints have streamed for about a second; takeoff is an OFFBOARD
+  position setpoint above the vehicle; hold is AUTO.LOITER; AUTO.LAND.
+
+Messages are built here and sent by the manager; nothing here keeps state.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mission.wire import Message, mavlink
+
+# SET_POSITION_TARGET_LOCAL_NED type_mask bits
+IGNORE_POS = 0b111
+IGNORE_VEL = 0b111 << 3
+IGNORE_ACC = 0b111 << 6
+IGNORE_YAW = 1 << 10
+IGNORE_YAW_RATE = 1 << 11
+
+ARDUCOPTER_MODES = {
+    0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL",
+    7: "CIRCLE", 9: "LAND", 11: "DRIFT", 13: "SPORT", 15: "AUTOTUNE", 16: "POSHOLD",
+    17: "BRAKE", 18: "THROW", 20: "GUIDED_NOGPS", 21: "SMART_RTL",
+}  # fmt: skip
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    """PX4's custom_mode: main mode in byte 2, sub mode in byte 3."""
+    return (main << 16) | (sub << 24)
+
+
+PX4_MAIN = {
+    1: "MANUAL",
+    2: "ALTCTL",
+    3: "POSCTL",
+    4: "AUTO",
+    5: "ACRO",
+    6: "OFFBOARD",
+    7: "STABILIZED",
+}
+PX4_AUTO = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND", 8: "FOLLOW"}
+
+
+@dataclass(frozen=True)
+class Dialect:
+    """One autopilot flavour's vocabulary, as custom_mode numbers and commands."""
+
+    flavour: str
+    guided: int
+    hold: int
+    land: int
+    #: Seconds of streamed setpoints before the guided mode is asked for.
+    prestream: float
+    #: True: take off with MAV_CMD_NAV_TAKEOFF; False: with a position setpoint.
+    takeoff_by_command: bool
+
+    def mode_name(self, custom_mode: int) -> str:
+        if self.flavour == "px4":
+            main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+            name = PX4_MAIN.get(main, f"MAIN{main}")
+            return f"{name}.{PX4_AUTO.get(sub, sub)}" if main == 4 else name
+        return ARDUCOPTER_MODES.get(custom_mode, f"MODE{custom_mode}")
+
+    def set_mode(self, target: int, custom_mode: int) -> Message:
+        """MAV_CMD_DO_SET_MODE for ``custom_mode`` (acknowledged by both autopilots)."""
+        if self.flavour == "px4":
+            params = (custom_mode >> 16 & 0xFF, custom_mode >> 24 & 0xFF)
+        else:
+            params = (custom_mode, 0)
+        return command_long(
+            target,
+            mavlink.MAV_CMD_DO_SET_MODE,
+            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            *params,
+        )
+
+    def takeoff(self, target: int, altitude: float, home_amsl: float | None) -> Message:
+        """MAV_CMD_NAV_TAKEOFF to ``altitude`` m above home (PX4 takes it AMSL)."""
+        if self.flavour == "px4":
+            alt = home_amsl + altitude if home_amsl is not None else math.nan
+            return command_long(target, mavlink.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 6), alt)
+        return command_long(target, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, altitude)
+
+
+ARDUCOPTER = Dialect("ardupilot", guided=4, hold=5, land=9, prestream=0.0, takeoff_by_command=True)
+PX4 = Dialect(
+    "px4",
+    guided=px4_custom_mode(6),
+    hold=px4_custom_mode(4, 3),
+    land=px4_custom_mode(4, 6),
+    prestream=1.5,
+    takeoff_by_command=False,
+)
+DIALECTS = {"ardupilot": ARDUCOPTER, "px4": PX4}
+
+
+def dialect_for(flavour: str | None) -> Dialect:
+    """The dialect of a flavour seen in HEARTBEAT; unknown autopilots get ArduCopter's."""
+    return DIALECTS.get(flavour or "", ARDUCOPTER)
+
+
+def command_long(target: int, command: int, *params: float, confirmation: int = 0) -> Message:
+    """COMMAND_LONG to (target, component 1); missing params are 0."""
+    p = [*params, *([0.0] * (7 - len(params)))]
+    return mavlink.MAVLink_command_long_message(
+        target, mavlink.MAV_COMP_ID_AUTOPILOT1, command, confirmation, *p
+    )
+
+
+def arm(target: int, armed: bool = True) -> Message:
+    return command_long(target, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if armed else 0.0)
+
+
+def message_interval(target: int, msg_id: int, rate_hz: float) -> Message:
+    """MAV_CMD_SET_MESSAGE_INTERVAL (rate 0: stop the stream)."""
+    interval = 1e6 / rate_hz if rate_hz > 0 else -1.0
+    return command_long(target, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval)
+
+
+def request_message(target: int, msg_id: int) -> Message:
+    return command_long(target, mavlink.MAV_CMD_REQUEST_MESSAGE, msg_id)
+
+
+def velocity_setpoint(
+    target: int,
+    time_boot_ms: int,
+    vel: np.ndarray,
+    acc: np.ndarray | None = None,
+    yaw: float | None = None,
+    hold_yaw: bool = True,
+) -> Message:
+    """SET_POSITION_TARGET_LOCAL_NED with a velocity (NED, m/s) and optional acceleration.
+
+    ``yaw`` (rad) when given; else with ``hold_yaw`` a zero yaw rate (keep the
+    heading), else neither (ArduCopter then faces the direction of travel).
+    """
+    mask = IGNORE_POS
+    if acc is None:
+        mask |= IGNORE_ACC
+        acc = np.zeros(3)
+    if yaw is not None and math.isfinite(yaw):
+        mask |= IGNORE_YAW_RATE
+        yaw_value, rate = yaw, 0.0
+    elif hold_yaw:
+        mask |= IGNORE_YAW
+        yaw_value, rate = 0.0, 0.0
+    else:
+        mask |= IGNORE_YAW | IGNORE_YAW_RATE
+        yaw_value, rate = 0.0, 0.0
+    return mavlink.MAVLink_set_position_target_local_ned_message(
+        time_boot_ms,
+        target,
+        mavlink.MAV_COMP_ID_AUTOPILOT1,
+        mavlink.MAV_FRAME_LOCAL_NED,
+        mask,
+        0.0,
+        0.0,
+        0.0,
+        *(float(x) for x in vel),
+        *(float(x) for x in acc),
+        yaw_value,
+        rate,
+    )
+
+
+def position_setpoint(target: int, time_boot_ms: int, pos: np.ndarray) -> Message:
+    """SET_POSITION_TARGET_LOCAL_NED with a position (the vehicle's local NED, m), yaw held."""
+    mask = IGNORE_VEL | IGNORE_ACC | IGNORE_YAW
+    return mavlink.MAVLink_set_position_target_local_ned_message(
+        time_boot_ms,
+        target,
+        mavlink.MAV_COMP_ID_AUTOPILOT1,
+        mavlink.MAV_FRAME_LOCAL_NED,
+        mask,
+        *(float(x) for x in pos),
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+    )
+
+
+def heartbeat() -> Message:
+    """The GCS's own HEARTBEAT (type GCS)."""
+    return mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3
+    )

@@ -1,0 +1,241 @@
+"""What the ground station knows about each vehicle, from what it hears.
+
+Vehicles are pinned to the mission by sysid: a sysid the mission does not
+name is counted and ignored, never given a slot. State comes from the
+autopilot component's messages (HEARTBEAT, LOCAL_POSITION_NED,
+GPS_GLOBAL_ORIGIN, HOME_POSITION, EXTENDED_SYS_STATE, COMMAND_ACK,
+STATUSTEXT); other components of the same system are counted, not used.
+
+Frames: ``local_pos`` is in the vehicle's own LOCAL_POSITION_NED frame
+(origin: its EKF origin). ``common_pos`` adds the offset of that origin in
+the common frame, from the mission's ``origin`` override when given, else
+from GPS_GLOBAL_ORIGIN (or HOME_POSITION minus home's local position). The
+common frame's origin is the mission's ``reference``, or the leader's own
+origin when the mission gives none.
+
+Non-finite or absurd telemetry is rejected and counted, never stored.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mission import geo
+from mission.geo import Geodetic
+from mission.model import Mission, Vehicle
+from mission.wire import Message, mavlink
+
+#: Telemetry beyond these is rejected as absurd.
+MAX_POSITION = 1.0e5  # m from the vehicle's origin
+MAX_SPEED = 100.0  # m/s
+
+FLAVOUR_OF_AUTOPILOT = {
+    mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot",
+    mavlink.MAV_AUTOPILOT_PX4: "px4",
+}
+
+
+@dataclass
+class VehicleState:
+    """One mission vehicle as the GCS sees it. Times are on the GCS clock, s."""
+
+    vehicle: Vehicle
+    flavour: str | None = None
+    heartbeat_at: float | None = None
+    base_mode: int = 0
+    custom_mode: int = 0
+    system_status: int = 0
+    landed_state: int = mavlink.MAV_LANDED_STATE_UNDEFINED
+    #: LOCAL_POSITION_NED: own frame, m and m/s; the vehicle's time_boot_ms in s.
+    local_pos: np.ndarray | None = None
+    local_vel: np.ndarray | None = None
+    boot_time: float | None = None
+    position_at: float | None = None
+    yaw: float = 0.0
+    origin: Geodetic | None = None
+    home: Geodetic | None = None
+    #: Offset of the vehicle's local origin in the common frame, NED m.
+    origin_offset: np.ndarray | None = None
+    acks: dict[int, tuple[int, float]] = field(default_factory=dict)
+    texts: deque[tuple[float, int, str]] = field(default_factory=lambda: deque(maxlen=20))
+    rejected: int = 0
+    position_updates: int = 0
+
+    @property
+    def sysid(self) -> int:
+        return self.vehicle.sysid
+
+    @property
+    def name(self) -> str:
+        return self.vehicle.name
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def common_pos(self) -> np.ndarray | None:
+        """Position in the common frame, NED m (None until position and origin are known)."""
+        if self.local_pos is None or self.origin_offset is None:
+            return None
+        return self.local_pos + self.origin_offset
+
+    def fresh(self, now: float, timeout: float) -> bool:
+        """Whether its position is known in the common frame and newer than ``timeout`` s."""
+        return (
+            self.position_at is not None
+            and self.origin_offset is not None
+            and now - self.position_at <= timeout
+        )
+
+    def heard(self, now: float, timeout: float = 3.0) -> bool:
+        return self.heartbeat_at is not None and now - self.heartbeat_at <= timeout
+
+
+class Fleet:
+    """The mission's vehicles, updated from decoded messages."""
+
+    def __init__(self, mission: Mission) -> None:
+        self.mission = mission
+        self.reference: Geodetic | None = mission.reference
+        self.vehicles: dict[int, VehicleState] = {
+            v.sysid: VehicleState(v) for v in mission.vehicles
+        }
+        for state in self.vehicles.values():
+            if state.vehicle.origin is not None:
+                state.origin_offset = np.array(state.vehicle.origin, dtype=float)
+        #: Messages from systems the mission does not name, by sysid.
+        self.strangers: Counter[int] = Counter()
+        #: Messages from other components of mission systems, by (sysid, compid).
+        self.other_components: Counter[tuple[int, int]] = Counter()
+
+    @property
+    def leader(self) -> VehicleState:
+        return self.vehicles[self.mission.leader_vehicle.sysid]
+
+    @property
+    def followers(self) -> list[VehicleState]:
+        return [self.vehicles[v.sysid] for v in self.mission.followers]
+
+    def handle(self, msg: Message, now: float) -> VehicleState | None:
+        """Take in one message heard at GCS time ``now``; returns the vehicle it updated, if any."""
+        sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
+        state = self.vehicles.get(sysid)
+        if state is None:
+            self.strangers[sysid] += 1
+            return None
+        if compid != mavlink.MAV_COMP_ID_AUTOPILOT1:
+            self.other_components[(sysid, compid)] += 1
+            return None
+        kind = msg.get_type()
+        handler = _HANDLERS.get(kind)
+        if handler is None:
+            return state
+        if not handler(self, state, msg, now):
+            state.rejected += 1
+        return state
+
+    # ---- message handlers: return False to reject -------------------------------
+    def _heartbeat(self, s: VehicleState, msg: Message, now: float) -> bool:
+        if msg.type in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER):
+            return True  # another GCS or a companion computer speaking for the system
+        s.flavour = FLAVOUR_OF_AUTOPILOT.get(msg.autopilot, "other")
+        s.heartbeat_at = now
+        s.base_mode = msg.base_mode
+        s.custom_mode = msg.custom_mode
+        s.system_status = msg.system_status
+        return True
+
+    def _local_position(self, s: VehicleState, msg: Message, now: float) -> bool:
+        pos = np.array([msg.x, msg.y, msg.z])
+        vel = np.array([msg.vx, msg.vy, msg.vz])
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
+            return False
+        if np.abs(pos).max() > MAX_POSITION or np.linalg.norm(vel) > MAX_SPEED:
+            return False
+        boot = msg.time_boot_ms / 1000.0
+        if s.boot_time is not None and boot < s.boot_time - 5.0:
+            s.boot_time = None  # the vehicle rebooted
+        if s.boot_time is not None and boot <= s.boot_time:
+            return True  # a duplicate or reordered sample: keep the newer one
+        s.local_pos, s.local_vel, s.boot_time = pos, vel, boot
+        s.position_at = now
+        s.position_updates += 1
+        return True
+
+    def _attitude(self, s: VehicleState, msg: Message, now: float) -> bool:
+        if not math.isfinite(msg.yaw):
+            return False
+        s.yaw = msg.yaw
+        return True
+
+    def _origin(self, s: VehicleState, msg: Message, now: float) -> bool:
+        point = Geodetic.from_mavlink(msg.latitude, msg.longitude, msg.altitude)
+        if not _plausible(point):
+            return False
+        self._set_origin(s, point)
+        return True
+
+    def _home(self, s: VehicleState, msg: Message, now: float) -> bool:
+        home = Geodetic.from_mavlink(msg.latitude, msg.longitude, msg.altitude)
+        local = np.array([msg.x, msg.y, msg.z])
+        if not _plausible(home) or not np.all(np.isfinite(local)):
+            return False
+        s.home = home
+        if s.origin is None:
+            # origin = home moved back by home's own local position
+            lat, lon, alt = geo.geodetic_of(home, -local)
+            self._set_origin(s, Geodetic(float(lat), float(lon), float(alt)))
+        return True
+
+    def _set_origin(self, s: VehicleState, point: Geodetic) -> None:
+        s.origin = point
+        if self.reference is None and s.vehicle.is_leader:
+            # no mission reference: the common frame is anchored at the leader's origin
+            self.reference = point
+            for other in self.vehicles.values():
+                if other.origin is not None and other.vehicle.origin is None:
+                    other.origin_offset = geo.ned_of(point, other.origin)
+        if s.vehicle.origin is None and self.reference is not None:
+            s.origin_offset = geo.ned_of(self.reference, point)
+
+    def _extended_sys_state(self, s: VehicleState, msg: Message, now: float) -> bool:
+        s.landed_state = msg.landed_state
+        return True
+
+    def _ack(self, s: VehicleState, msg: Message, now: float) -> bool:
+        s.acks[msg.command] = (msg.result, now)
+        return True
+
+    def _text(self, s: VehicleState, msg: Message, now: float) -> bool:
+        text = msg.text if isinstance(msg.text, str) else msg.text.decode("utf-8", "replace")
+        s.texts.append((now, msg.severity, text.rstrip("\x00")))
+        return True
+
+
+def _plausible(point: Geodetic) -> bool:
+    return (
+        math.isfinite(point.lat)
+        and math.isfinite(point.lon)
+        and math.isfinite(point.alt)
+        and -90.0 <= point.lat <= 90.0
+        and -180.0 <= point.lon <= 180.0
+        and -1000.0 < point.alt < 20000.0
+        and not (point.lat == 0.0 and point.lon == 0.0)
+    )
+
+
+_HANDLERS = {
+    "HEARTBEAT": Fleet._heartbeat,
+    "LOCAL_POSITION_NED": Fleet._local_position,
+    "ATTITUDE": Fleet._attitude,
+    "GPS_GLOBAL_ORIGIN": Fleet._origin,
+    "HOME_POSITION": Fleet._home,
+    "EXTENDED_SYS_STATE": Fleet._extended_sys_state,
+    "COMMAND_ACK": Fleet._ack,
+    "STATUSTEXT": Fleet._text,
+}

@@ -1,0 +1,289 @@
+"""The paper's formation law (§3), with its typos resolved: pure, vectorized over followers.
+
+numpy in, numpy out: no sockets, no clocks, no asyncio. ``step`` takes the
+leader's and followers' states in the common NED frame and the law's state,
+and returns the followers' velocity commands and the new state. Time comes
+only from the leader's own timestamps, so the same input always gives the
+same output, live, sped up or in replay.
+
+With ψ_L the leader's course, R(ψ) = [[cos ψ, −sin ψ], [sin ψ, cos ψ]]
+mapping (forward, right) to (north, east), J = [[0, −1], [1, 0]] and s_i the
+slot (forward, right) of follower i (DESIGN.md, "The formation law"):
+
+1. expected position    p_i* = p_L + R(ψ_L) s_i            (eq. 6; the paper's
+   printed X row has a sign error and is not a rotation)
+2. leader-frame error   e_i = R(ψ_L)ᵀ (p_i* − p_i)          (eq. 7)
+3. command              v_i = R(ψ_L) (K_p e_i + K_i ∫e_i dt) + dp_i*/dt   (eqs. 9-10)
+   feedforward          dp_i*/dt = v_L + ψ̇_L R(ψ_L) J s_i
+4. altitude             v_z = k_z (z_L + slot_down − z_i) + v_L,z; yaw held or = ψ_L
+5. what a real controller needs: horizontal speed and acceleration limits,
+   anti-windup (no integration while saturated, and a bound), integrator
+   reset when a follower (re)joins, non-finite input refused;
+6. the course is trusted above ``course_trust_speed`` and frozen below
+   ``course_freeze_speed`` (hysteresis); at start it is the leader's yaw;
+7. beyond the paper: the slot's acceleration
+   d²p_i*/dt² = a_L + ψ̈ R J s_i − ψ̇² R s_i as an acceleration feedforward,
+   and an optional prediction of every state ``lead_time`` ahead (leader and
+   followers alike, so a steady formation is unchanged) to cover telemetry
+   latency; ``error`` is always against the slot now.
+
+ψ̇_L is the filtered rate of change of the measured course, ψ̈ the filtered
+rate of change of ψ̇, a_L the filtered derivative of the leader's velocity
+(time constant ``estimate_tau`` for each).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from mission.model import Formation
+
+J = np.array([[0.0, -1.0], [1.0, 0.0]])
+
+
+class FormationInputError(ValueError):
+    """The leader's state handed to the law is not finite, or the inputs do not fit together."""
+
+
+def rotation(psi: float) -> np.ndarray:
+    """R(ψ): (forward, right) -> (north, east), shape (2, 2)."""
+    c, s = math.cos(psi), math.sin(psi)
+    return np.array([[c, -s], [s, c]])
+
+
+def wrap(angle: float) -> float:
+    """Angle wrapped to (−π, π], rad."""
+    return math.atan2(math.sin(angle), math.cos(angle))
+
+
+@dataclass(frozen=True)
+class Leader:
+    """The leader's state: common frame NED, m and m/s; ``t`` its own timestamp, s."""
+
+    t: float
+    pos: np.ndarray  # (3,)
+    vel: np.ndarray  # (3,)
+    yaw: float  # rad, used for the course until the leader moves
+
+
+@dataclass(frozen=True)
+class Followers:
+    """The followers' states, common frame NED: ``pos`` and ``vel`` (M, 3), ``slots`` (M, 3).
+
+    ``fresh`` (M,) says which followers have current telemetry; the others
+    get no command and their integrators reset when they come back.
+    """
+
+    pos: np.ndarray
+    vel: np.ndarray
+    slots: np.ndarray
+    fresh: np.ndarray
+
+
+@dataclass(frozen=True)
+class LawState:
+    """What the law remembers between steps (all arrays copied, never shared)."""
+
+    started: bool = False
+    t: float = 0.0
+    course: float = 0.0  # rad
+    course_trusted: bool = False
+    course_rate: float = 0.0  # rad/s
+    course_accel: float = 0.0  # rad/s²
+    leader_vel: np.ndarray | None = None  # (3,) last leader velocity
+    leader_acc: np.ndarray | None = None  # (3,) filtered leader acceleration
+    integral: np.ndarray | None = None  # (M, 2) ∫e dt, leader frame, m·s
+    last_cmd: np.ndarray | None = None  # (M, 2) last horizontal command, m/s
+    active: np.ndarray | None = None  # (M,) followers commanded at the last step
+
+
+@dataclass(frozen=True)
+class Command:
+    """What the law asks of each follower, and the figures behind it.
+
+    ``vel`` (M, 3) m/s and ``acc`` (M, 3) m/s² are NED; rows of followers
+    without fresh telemetry are zero and ``valid`` is False for them.
+    ``yaw`` (M,) rad, NaN for "hold your yaw". ``slot_pos`` (M, 3) are the
+    expected positions p_i* (common frame NED) and ``error`` (M, 2) the
+    leader-frame errors e_i (forward, right), m.
+    """
+
+    vel: np.ndarray
+    acc: np.ndarray
+    yaw: np.ndarray
+    slot_pos: np.ndarray
+    error: np.ndarray
+    valid: np.ndarray
+    saturated: np.ndarray
+    course: float
+    course_rate: float
+
+
+def _slots(leader_pos: np.ndarray, r: np.ndarray, slots: np.ndarray) -> np.ndarray:
+    """Expected positions p_i* = p_L + R s_i (horizontal), z_L + slot down, (M, 3)."""
+    out = np.empty((len(slots), 3))
+    out[:, :2] = leader_pos[:2] + slots[:, :2] @ r.T
+    out[:, 2] = leader_pos[2] + slots[:, 2]
+    return out
+
+
+def _update_course(p: Formation, st: LawState, leader: Leader, dt: float) -> LawState:
+    """Course hysteresis, course rate and leader acceleration estimates."""
+    v = np.asarray(leader.vel, dtype=float)
+    speed = math.hypot(v[0], v[1])
+    if not st.started:
+        return replace(
+            st,
+            started=True,
+            t=leader.t,
+            course=wrap(leader.yaw),
+            course_trusted=speed > p.course_trust_speed,
+            course_rate=0.0,
+            course_accel=0.0,
+            leader_vel=v.copy(),
+            leader_acc=np.zeros(3),
+        )
+    alpha = dt / (p.estimate_tau + dt) if dt > 0 else 0.0
+    acc = st.leader_acc.copy()
+    if dt > 0:
+        acc += alpha * ((v - st.leader_vel) / dt - acc)
+    trusted = st.course_trusted
+    if trusted and speed < p.course_freeze_speed:
+        trusted = False
+    elif not trusted and speed > p.course_trust_speed:
+        trusted = True
+    course, rate, rate_acc = st.course, st.course_rate, st.course_accel
+    if trusted:
+        measured = math.atan2(v[1], v[0])
+        if st.course_trusted and dt > 0:
+            rate += alpha * (wrap(measured - st.course) / dt - rate)
+            rate_acc += alpha * ((rate - st.course_rate) / dt - rate_acc)
+        course = measured
+    else:
+        rate = rate_acc = 0.0
+    return replace(
+        st,
+        t=leader.t,
+        course=course,
+        course_trusted=trusted,
+        course_rate=rate,
+        course_accel=rate_acc,
+        leader_vel=v.copy(),
+        leader_acc=acc,
+    )
+
+
+def step(
+    p: Formation, st: LawState, leader: Leader, followers: Followers
+) -> tuple[Command, LawState]:
+    """One control cycle of the law for M followers; returns their commands and the new state.
+
+    Raises FormationInputError if the leader's state is not finite or the
+    follower arrays do not have the shapes (M, 3) / (M,). Followers whose
+    state is not finite are treated as not fresh.
+    """
+    lpos = np.asarray(leader.pos, dtype=float)
+    lvel = np.asarray(leader.vel, dtype=float)
+    if (
+        lpos.shape != (3,)
+        or lvel.shape != (3,)
+        or not np.all(np.isfinite(lpos))
+        or not np.all(np.isfinite(lvel))
+        or not math.isfinite(leader.t)
+        or not math.isfinite(leader.yaw)
+    ):
+        raise FormationInputError(
+            f"leader state is not finite: pos {lpos}, vel {lvel}, t {leader.t}"
+        )
+    pos = np.asarray(followers.pos, dtype=float)
+    vel = np.asarray(followers.vel, dtype=float)
+    slots = np.asarray(followers.slots, dtype=float)
+    m = slots.shape[0]
+    if pos.shape != (m, 3) or vel.shape != (m, 3) or slots.shape != (m, 3):
+        raise FormationInputError(
+            f"follower arrays must be (M, 3): pos {pos.shape}, vel {vel.shape}, slots {slots.shape}"
+        )
+    fresh = np.asarray(followers.fresh, dtype=bool).reshape(m)
+    fresh = fresh & np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1)
+    dt = leader.t - st.t if st.started else 0.0
+    if dt < 0:
+        raise FormationInputError(f"leader time went backwards: {st.t} -> {leader.t}")
+
+    st = _update_course(p, st, leader, dt)
+    integral = np.zeros((m, 2)) if st.integral is None else st.integral.copy()
+    last_cmd = np.zeros((m, 2)) if st.last_cmd is None else st.last_cmd.copy()
+    active = np.zeros(m, dtype=bool) if st.active is None else st.active
+    # (re)join: integrator reset, command starts from the follower's velocity
+    joined = fresh & ~active
+    integral[joined] = 0.0
+    last_cmd[joined] = vel[joined, :2]
+
+    s = slots[:, :2]
+    slot_pos = _slots(lpos, rotation(st.course), slots)  # p_i* = p_L + R s_i, now
+    # leader prediction over the known lag (item 7); without it the same as now
+    acc_l = st.leader_acc
+    tau = p.lead_time
+    rate = st.course_rate + st.course_accel * tau
+    psi = st.course + st.course_rate * tau + 0.5 * st.course_accel * tau * tau
+    lp = lpos + lvel * tau + 0.5 * acc_l * tau * tau
+    lv = lvel + acc_l * tau
+    r = rotation(psi)
+    aim = _slots(lp, r, slots) if tau > 0 else slot_pos
+    ahead = pos[:, :2] + vel[:, :2] * tau
+    err = (aim[:, :2] - ahead) @ r  # e_i = Rᵀ (p_i* − p_i), rows
+    err[~fresh] = 0.0
+    error_now = (slot_pos[:, :2] - pos[:, :2]) @ rotation(st.course)
+    error_now[~fresh] = 0.0
+
+    kp = np.array([p.forward.kp, p.lateral.kp])
+    ki = np.array([p.forward.ki, p.lateral.ki])
+    ff = lv[:2] + rate * (s @ (r @ J).T)  # v_L + ψ̇ R J s_i
+    trial = integral + err * dt
+    np.clip(trial, -p.integrator_limit, p.integrator_limit, out=trial)
+    cmd = (kp * err + ki * trial) @ r.T + ff
+
+    # saturation: speed, then acceleration (rate of change of the command)
+    speed = np.linalg.norm(cmd, axis=1)
+    over = speed > p.max_speed
+    cmd[over] *= (p.max_speed / speed[over])[:, None]
+    if dt > 0:
+        change = cmd - last_cmd
+        step_norm = np.linalg.norm(change, axis=1)
+        limit = p.max_accel * dt
+        fast = step_norm > limit
+        cmd[fast] = last_cmd[fast] + change[fast] * (limit / step_norm[fast])[:, None]
+        over |= fast
+    # anti-windup: no integration while the command is saturated
+    integral = np.where((over | ~fresh)[:, None], integral, trial)
+
+    vz = p.vertical_kp * (aim[:, 2] - pos[:, 2] - vel[:, 2] * tau) + lv[2]
+    np.clip(vz, -p.max_climb, p.max_climb, out=vz)
+
+    vel_cmd = np.zeros((m, 3))
+    vel_cmd[:, :2] = cmd
+    vel_cmd[:, 2] = vz
+    acc_cmd = np.zeros((m, 3))
+    if p.accel_feedforward:
+        # a_L + ψ̈ R J s_i − ψ̇² R s_i
+        acc_cmd[:, :2] = acc_l[:2] + st.course_accel * (s @ (r @ J).T) - rate * rate * (s @ r.T)
+        acc_cmd[over] = 0.0
+    vel_cmd[~fresh] = 0.0
+    acc_cmd[~fresh] = 0.0
+    yaw = np.full(m, psi if p.yaw == "course" else math.nan)
+    last_cmd = np.where(fresh[:, None], cmd, last_cmd)
+    new_state = replace(st, integral=integral, last_cmd=last_cmd, active=fresh.copy())
+    command = Command(
+        vel=vel_cmd,
+        acc=acc_cmd,
+        yaw=yaw,
+        slot_pos=slot_pos,
+        error=error_now,
+        valid=fresh,
+        saturated=over & fresh,
+        course=psi,
+        course_rate=rate,
+    )
+    return command, new_state

@@ -1,0 +1,640 @@
+"""The formation manager: brings every vehicle up, flies the formation, ends the flight.
+
+No I/O and no clock of its own: ``on_message(msg, now)`` takes each decoded
+message, ``tick(now)`` runs the fixed-rate supervisor, ``shutdown(now)``
+leaves everyone holding; each returns the messages to send as
+``(sysid, message)``. ``now`` is the GCS clock in seconds (wall time x
+speedup live, the log's time in replay), so the same input gives the same
+output.
+
+Phases::
+
+    connect ──► prepare ──► formation ──► end ──► done
+    (every       (per vehicle, per      (law on each     (hold or land,
+     mission      flavour, below)        leader update)   confirmed)
+     vehicle heard)
+
+Preparation of one vehicle:
+
+* ArduCopter: streams (SET_MESSAGE_INTERVAL; it sends only HEARTBEAT until
+  asked) → GUIDED, confirmed from HEARTBEAT and retried (an early mode can
+  be overridden) → arm, retried until its position estimate is ready → take
+  off at once (it disarms itself after ~10 s on the ground) → climb → ready.
+* PX4: streams → setpoints streaming for ``prestream`` s → OFFBOARD,
+  confirmed and retried → arm → climb on a position setpoint → ready.
+* An ``external`` leader is only watched: streams, then ready when its
+  position is known in the common frame.
+
+Formation: each new leader LOCAL_POSITION_NED runs the law (gcs/formation.py)
+and sends every follower its setpoint; the supervisor drives a scripted
+leader at ``gcs.rate``. Failsafes: a stale leader (no update for
+``gcs.stale_timeout``) makes followers hold (zero velocity) until it is back,
+when the law restarts; a stale follower is reported and its integrator reset
+when it rejoins; ``shutdown`` sends zero velocity and each autopilot's hold
+mode.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from gcs import autopilots as ap
+from gcs import formation
+from gcs.fleet import Fleet, VehicleState
+from gcs.metrics import FlightMetrics
+from mission.model import Mission
+from mission.profile import LeaderProfile
+from mission.wire import Message, mavlink
+
+log = logging.getLogger("gcs.manager")
+
+Outgoing = tuple[int, Message]
+
+#: Seconds between retries of an unacknowledged command, and of mode/arm requests.
+COMMAND_RETRY = 1.0
+MODE_RETRY = 1.5
+ARM_RETRY = 2.0
+#: Give up re-sending one command after this many tries (the step retries it later).
+COMMAND_TRIES = 5
+#: A climb that has not reached this fraction of the takeoff altitude...
+CLIMB_DONE = 0.95
+#: ... within this many seconds is asked again.
+CLIMB_TIMEOUT = 20.0
+#: After the end action is asked, give up waiting for confirmation after this long, s.
+END_TIMEOUT = 30.0
+#: Samples are brought forward to the cycle time by at most this much, s.
+MAX_EXTRAPOLATION = 0.25
+
+
+class Phase(Enum):
+    CONNECT = "connect"
+    PREPARE = "prepare"
+    FORMATION = "formation"
+    END = "end"
+    DONE = "done"
+    FAILED = "failed"
+
+
+class Step(Enum):
+    """Where one vehicle is in its preparation."""
+
+    WAIT = "wait"
+    STREAMS = "streams"
+    PRESTREAM = "prestream"
+    MODE = "mode"
+    ARM = "arm"
+    TAKEOFF = "takeoff"
+    CLIMB = "climb"
+    READY = "ready"
+
+
+@dataclass
+class _Pending:
+    msg: Message
+    label: str
+    sent_at: float | None = None
+    tries: int = 0
+
+
+class Commands:
+    """COMMAND_LONGs in flight: one at a time per vehicle (ACKs carry only the command id),
+    re-sent every COMMAND_RETRY s until acknowledged, COMMAND_TRIES times at most."""
+
+    def __init__(self) -> None:
+        self._queues: dict[int, deque[_Pending]] = {}
+        #: Last result per (sysid, label): (MAV_RESULT, GCS time).
+        self.results: dict[tuple[int, str], tuple[int, float]] = {}
+
+    def submit(self, sysid: int, msg: Message, label: str) -> None:
+        q = self._queues.setdefault(sysid, deque())
+        if any(p.label == label for p in q):
+            return
+        q.append(_Pending(msg, label))
+
+    def busy(self, sysid: int, label: str | None = None) -> bool:
+        q = self._queues.get(sysid, ())
+        return any(label is None or p.label == label for p in q)
+
+    def on_ack(self, sysid: int, msg: Message, now: float) -> str | None:
+        q = self._queues.get(sysid)
+        if not q or q[0].msg.command != msg.command or q[0].sent_at is None:
+            return None
+        if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
+            q[0].sent_at = now  # keep waiting, do not re-send
+            return None
+        head = q.popleft()
+        self.results[(sysid, head.label)] = (msg.result, now)
+        if msg.result != mavlink.MAV_RESULT_ACCEPTED:
+            log.info("%d: %s -> %s", sysid, head.label, _result_name(msg.result))
+        return head.label
+
+    def tick(self, now: float) -> list[Outgoing]:
+        out: list[Outgoing] = []
+        for sysid, q in self._queues.items():
+            if not q:
+                continue
+            head = q[0]
+            if head.sent_at is not None and now - head.sent_at < COMMAND_RETRY:
+                continue
+            if head.tries >= COMMAND_TRIES:
+                log.warning("%d: %s not acknowledged after %d tries", sysid, head.label, head.tries)
+                self.results[(sysid, head.label)] = (-1, now)
+                q.popleft()
+                continue
+            if head.tries:
+                log.info("%d: %s: no ACK, retry %d", sysid, head.label, head.tries)
+            head.tries += 1
+            head.sent_at = now
+            out.append((sysid, head.msg))
+        return out
+
+    def result(self, sysid: int, label: str) -> int | None:
+        r = self.results.get((sysid, label))
+        return r[0] if r else None
+
+    def forget(self, sysid: int, label: str) -> None:
+        self.results.pop((sysid, label), None)
+
+
+def _now_position(s: VehicleState, now: float) -> np.ndarray:
+    """A vehicle's common-frame position brought forward to ``now`` from its last sample.
+
+    Samples of different vehicles arrive at different times (and vehicle clocks
+    are not comparable), so each is moved on by its age on the GCS clock, at
+    its own velocity: the law and the figures then compare positions of one
+    instant.
+    """
+    age = min(max(now - s.position_at, 0.0), MAX_EXTRAPOLATION)
+    return s.common_pos + s.local_vel * age
+
+
+def _result_name(result: int) -> str:
+    entry = mavlink.enums["MAV_RESULT"].get(result)
+    return entry.name if entry is not None else f"result {result}"
+
+
+@dataclass
+class _Task:
+    """One vehicle's preparation state."""
+
+    step: Step = Step.WAIT
+    since: float = 0.0
+    next_try: float = 0.0
+    ground_z: float | None = None  # local z when it armed, m
+    target: np.ndarray | None = None  # PX4: local position setpoint while climbing/ready
+    stale: bool = False
+    origin_next: float = 0.0  # next GPS_GLOBAL_ORIGIN / HOME_POSITION request
+
+
+class Manager:
+    """Sequences the mission's vehicles and flies the formation (see the module docstring)."""
+
+    def __init__(self, mission: Mission, fleet: Fleet | None = None) -> None:
+        self.mission = mission
+        self.fleet = fleet or Fleet(mission)
+        self.params = mission.formation
+        self.gcs = mission.gcs
+        self.phase = Phase.CONNECT
+        self.phase_since = 0.0
+        self.commands = Commands()
+        self.external_leader = mission.leader.mode == "external"
+        self.profile = None if self.external_leader else LeaderProfile(mission.leader)
+        self.tasks = {v.sysid: _Task() for v in mission.vehicles}
+        self.followers = [self.fleet.vehicles[v.sysid] for v in mission.followers]
+        self.slots = np.array([v.slot for v in mission.followers], dtype=float).reshape(-1, 3)
+        names = [v.name for v in mission.vehicles]
+        self.metrics = FlightMetrics([v.name for v in mission.followers], names)
+        self.law_state = formation.LawState()
+        self.formation_start: float | None = None
+        self.end_reason = ""
+        self.last_errors = np.full(len(self.followers), math.nan)
+        self.last_command: formation.Command | None = None
+        self._start = None
+        self._next_heartbeat = 0.0
+        self._next_setpoint = 0.0
+        self._last_cycle = -math.inf
+        self._leader_stale = False
+        self._follower_out: dict[int, Message] = {}
+        self._end_next_try = -math.inf
+        rate = self.gcs.telemetry_rate
+        self.streams = {
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: rate,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: min(rate, 10.0),
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 2.0,
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+        }
+
+    # ---- helpers ---------------------------------------------------------------
+    def _ms(self, now: float) -> int:
+        return int(now * 1000.0) & 0xFFFFFFFF
+
+    def _set_phase(self, phase: Phase, now: float, why: str = "") -> None:
+        self.phase = phase
+        self.phase_since = now
+        log.info("phase %s%s", phase.value, f": {why}" if why else "")
+
+    def _set_step(self, s: VehicleState, task: _Task, step: Step, now: float) -> None:
+        if task.step != step:
+            log.info("%s (%d): %s", s.name, s.sysid, step.value)
+        task.step = step
+        task.since = now
+        task.next_try = now
+
+    def _commanded(self) -> list[VehicleState]:
+        """Vehicles this GCS flies (all but an external leader)."""
+        return [
+            s
+            for s in self.fleet.vehicles.values()
+            if not (self.external_leader and s.vehicle.is_leader)
+        ]
+
+    def _dialect(self, s: VehicleState) -> ap.Dialect:
+        return ap.dialect_for(s.flavour)
+
+    def _in_guided(self, s: VehicleState) -> bool:
+        return s.custom_mode == self._dialect(s).guided
+
+    # ---- input -------------------------------------------------------------------
+    def on_message(self, msg: Message, now: float) -> list[Outgoing]:
+        """Take in a decoded message heard at ``now``; returns what to send in response."""
+        if self._start is None:
+            self._start = now
+            self.phase_since = now
+        leader = self.fleet.leader
+        before = leader.position_updates
+        state = self.fleet.handle(msg, now)
+        if state is None:
+            return []
+        if msg.get_type() == "COMMAND_ACK":
+            self.commands.on_ack(state.sysid, msg, now)
+        elif msg.get_type() == "STATUSTEXT" and msg.severity <= mavlink.MAV_SEVERITY_WARNING:
+            log.info("%s (%d) says: %s", state.name, state.sysid, state.texts[-1][2])
+        if (
+            self.phase == Phase.FORMATION
+            and state is leader
+            and leader.position_updates > before
+            and leader.fresh(now, self.gcs.stale_timeout)
+        ):
+            return self._control_cycle(now)
+        return []
+
+    # ---- the formation cycle ----------------------------------------------------------
+    def _control_cycle(self, now: float) -> list[Outgoing]:
+        leader = self.fleet.leader
+        if self._leader_stale:
+            log.info("leader is back: formation law restarts")
+            self._leader_stale = False
+            self.law_state = formation.LawState()
+        m = len(self.followers)
+        pos = np.full((m, 3), math.nan)
+        vel = np.zeros((m, 3))
+        fresh = np.zeros(m, dtype=bool)
+        for i, f in enumerate(self.followers):
+            task = self.tasks[f.sysid]
+            ok = f.fresh(now, self.gcs.stale_timeout)
+            if ok != (not task.stale):
+                task.stale = not ok
+                log.info("%s (%d) %s", f.name, f.sysid, "is stale" if task.stale else "rejoined")
+            if f.common_pos is not None:
+                pos[i] = _now_position(f, now)
+                vel[i] = f.local_vel
+            fresh[i] = ok and task.step == Step.READY and f.armed and self._in_guided(f)
+        cmd, self.law_state = formation.step(
+            self.params,
+            self.law_state,
+            formation.Leader(
+                leader.boot_time, _now_position(leader, now), leader.local_vel, leader.yaw
+            ),
+            formation.Followers(pos, vel, self.slots, fresh),
+        )
+        self.last_command = cmd
+        out: list[Outgoing] = []
+        ms = self._ms(now)
+        for i, f in enumerate(self.followers):
+            if cmd.valid[i]:
+                acc = cmd.acc[i] if self.params.accel_feedforward else None
+                yaw = None if math.isnan(cmd.yaw[i]) else float(cmd.yaw[i])
+                msg = ap.velocity_setpoint(f.sysid, ms, cmd.vel[i], acc, yaw)
+            else:
+                msg = ap.velocity_setpoint(f.sysid, ms, np.zeros(3))
+            self._follower_out[f.sysid] = msg
+            out.append((f.sysid, msg))
+        errors = np.where(cmd.valid, np.linalg.norm(cmd.slot_pos - pos, axis=1), math.nan)
+        self.last_errors = errors
+        self._last_cycle = now
+        t_rel = now - self.formation_start
+        if self.profile is not None:
+            c = self.profile.at(t_rel)
+            segment, label = c.index, c.label
+        else:
+            segment, label = 0, "external"
+        positions = np.array(
+            [
+                _now_position(s, now) if s.common_pos is not None else np.full(3, math.nan)
+                for s in self.fleet.vehicles.values()
+            ]
+        )
+        self.metrics.add(t_rel, segment, label, errors, positions)
+        return out
+
+    # ---- the supervisor ----------------------------------------------------------------
+    def tick(self, now: float) -> list[Outgoing]:
+        """Fixed-rate supervision at ``now``: sequencing, the scripted leader, failsafes."""
+        if self._start is None:
+            self._start = now
+            self.phase_since = now
+        out: list[Outgoing] = []
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + 1.0
+            out += [
+                (s.sysid, ap.heartbeat()) for s in self.fleet.vehicles.values() if s.heartbeat_at
+            ]
+        setpoint_due = now >= self._next_setpoint
+        if setpoint_due:
+            self._next_setpoint = now + 1.0 / self.gcs.rate
+        if self.phase == Phase.CONNECT:
+            self._connect(now)
+        if self.phase == Phase.PREPARE:
+            out += self._prepare(now, setpoint_due)
+        if self.phase == Phase.FORMATION:
+            out += self._formation(now, setpoint_due)
+        if self.phase == Phase.END:
+            out += self._end(now, setpoint_due)
+        out += self.commands.tick(now)
+        return out
+
+    def _connect(self, now: float) -> None:
+        missing = [s for s in self.fleet.vehicles.values() if s.heartbeat_at is None]
+        if not missing:
+            names = ", ".join(
+                f"{s.name} ({s.sysid}, {s.flavour})" for s in self.fleet.vehicles.values()
+            )
+            self._set_phase(Phase.PREPARE, now, f"all vehicles heard: {names}")
+            return
+        timeout = self.gcs.connect_timeout
+        if timeout and now - self.phase_since > timeout:
+            names = ", ".join(f"{s.name} (sysid {s.sysid})" for s in missing)
+            self.end_reason = f"never heard from {names} within {timeout:g} s"
+            self._set_phase(Phase.FAILED, now, self.end_reason)
+
+    def _request_streams(self, s: VehicleState) -> None:
+        for msg_id, rate in self.streams.items():
+            name = mavlink.mavlink_map[msg_id].msgname
+            self.commands.submit(
+                s.sysid, ap.message_interval(s.sysid, msg_id, rate), f"stream {name}"
+            )
+
+    def _request_origin(self, s: VehicleState, task: _Task, now: float) -> None:
+        """Ask for GPS_GLOBAL_ORIGIN and HOME_POSITION every 2 s until the origin is known."""
+        if s.origin_offset is not None or now < task.origin_next:
+            return
+        task.origin_next = now + 2.0
+        for msg_id, label in (
+            (mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, "request GPS_GLOBAL_ORIGIN"),
+            (mavlink.MAVLINK_MSG_ID_HOME_POSITION, "request HOME_POSITION"),
+        ):
+            if not self.commands.busy(s.sysid, label):
+                self.commands.submit(s.sysid, ap.request_message(s.sysid, msg_id), label)
+
+    def _prepare(self, now: float, setpoint_due: bool) -> list[Outgoing]:
+        out: list[Outgoing] = []
+        ready = True
+        for s in self.fleet.vehicles.values():
+            task = self.tasks[s.sysid]
+            self._request_origin(s, task, now)
+            if self.external_leader and s.vehicle.is_leader:
+                self._watch(s, task, now)
+            else:
+                self._sequence(s, task, now)
+                if setpoint_due and task.target is not None:
+                    out.append((s.sysid, ap.position_setpoint(s.sysid, self._ms(now), task.target)))
+            ready &= task.step == Step.READY and s.origin_offset is not None
+        if ready:
+            self.formation_start = now
+            self.law_state = formation.LawState()
+            self._set_phase(Phase.FORMATION, now, f"{self.mission.flight_duration:g} s")
+            out += self._formation(now, True)
+        return out
+
+    def _watch(self, s: VehicleState, task: _Task, now: float) -> None:
+        if task.step == Step.WAIT:
+            self._request_streams(s)
+            self._set_step(s, task, Step.STREAMS, now)
+        elif task.step == Step.STREAMS and s.fresh(now, self.gcs.stale_timeout):
+            self._set_step(s, task, Step.READY, now)
+
+    def _sequence(self, s: VehicleState, task: _Task, now: float) -> None:
+        d = self._dialect(s)
+        step = task.step
+        if step == Step.WAIT:
+            self._request_streams(s)
+            self._set_step(s, task, Step.STREAMS, now)
+        elif step == Step.STREAMS:
+            if not self.commands.busy(s.sysid):
+                self._set_step(s, task, Step.MODE if d.takeoff_by_command else Step.PRESTREAM, now)
+        elif step == Step.PRESTREAM:
+            # PX4 needs setpoints streaming before OFFBOARD: hold where it stands
+            if s.local_pos is None:
+                task.since = now
+            elif task.target is None:
+                task.target = s.local_pos.copy()
+                task.since = now
+            elif now - task.since >= d.prestream:
+                self._set_step(s, task, Step.MODE, now)
+        elif step == Step.MODE:
+            if self._in_guided(s):
+                self._set_step(s, task, Step.ARM, now)
+            elif now >= task.next_try:
+                task.next_try = now + MODE_RETRY
+                self.commands.submit(
+                    s.sysid, d.set_mode(s.sysid, d.guided), "mode " + d.mode_name(d.guided)
+                )
+        elif step == Step.ARM:
+            if not self._in_guided(s):
+                log.info(
+                    "%s (%d): mode is %s, not %s",
+                    s.name,
+                    s.sysid,
+                    d.mode_name(s.custom_mode),
+                    d.mode_name(d.guided),
+                )
+                self._set_step(s, task, Step.MODE, now)
+            elif s.armed:
+                task.ground_z = float(s.local_pos[2]) if s.local_pos is not None else None
+                if d.takeoff_by_command:
+                    self._set_step(s, task, Step.TAKEOFF, now)
+                else:
+                    task.target = s.local_pos.copy() - [0.0, 0.0, s.vehicle.takeoff_altitude]
+                    self._set_step(s, task, Step.CLIMB, now)
+            elif now >= task.next_try:
+                task.next_try = now + ARM_RETRY
+                self.commands.submit(s.sysid, ap.arm(s.sysid), "arm")
+        elif step == Step.TAKEOFF:
+            if not s.armed:
+                self._set_step(s, task, Step.ARM, now)
+            elif self.commands.result(s.sysid, "takeoff") == mavlink.MAV_RESULT_ACCEPTED:
+                self.commands.forget(s.sysid, "takeoff")
+                self._set_step(s, task, Step.CLIMB, now)
+            elif now >= task.next_try and not self.commands.busy(s.sysid, "takeoff"):
+                task.next_try = now + COMMAND_RETRY
+                home_amsl = s.home.alt if s.home is not None else None
+                self.commands.submit(
+                    s.sysid, d.takeoff(s.sysid, s.vehicle.takeoff_altitude, home_amsl), "takeoff"
+                )
+        elif step == Step.CLIMB:
+            if not s.armed:
+                log.warning("%s (%d) disarmed while climbing", s.name, s.sysid)
+                task.target = None if d.takeoff_by_command else task.target
+                self._set_step(s, task, Step.ARM, now)
+            elif self._climbed(s, task):
+                self._set_step(s, task, Step.READY, now)
+            elif now - task.since > CLIMB_TIMEOUT and d.takeoff_by_command:
+                log.warning("%s (%d) has not reached altitude; asking again", s.name, s.sysid)
+                self._set_step(s, task, Step.TAKEOFF, now)
+        elif step == Step.READY:
+            if not s.armed:
+                log.warning("%s (%d) disarmed while waiting", s.name, s.sysid)
+                self._set_step(s, task, Step.ARM, now)
+            elif not self._in_guided(s):
+                log.warning("%s (%d) left %s", s.name, s.sysid, d.mode_name(d.guided))
+                self._set_step(s, task, Step.MODE, now)
+
+    def _climbed(self, s: VehicleState, task: _Task) -> bool:
+        if s.local_pos is None or task.ground_z is None:
+            return False
+        climbed = task.ground_z - float(s.local_pos[2])
+        return (
+            climbed >= CLIMB_DONE * s.vehicle.takeoff_altitude and abs(float(s.local_vel[2])) < 0.3
+        )
+
+    def _formation(self, now: float, setpoint_due: bool) -> list[Outgoing]:
+        t_rel = now - self.formation_start
+        if t_rel >= self.mission.flight_duration:
+            self.end_reason = "flight complete"
+            self._set_phase(Phase.END, now, f"{self.mission.end_action} ({self.end_reason})")
+            return self._end(now, True)
+        out: list[Outgoing] = []
+        leader = self.fleet.leader
+        if not setpoint_due:
+            return out
+        ms = self._ms(now)
+        if self.profile is not None:
+            c = self.profile.at(t_rel)
+            vel = np.zeros(3)
+            vel[:2] = c.vel
+            vel[2] = self._hold_altitude(leader)
+            acc = np.array([c.acc[0], c.acc[1], 0.0]) if self.params.accel_feedforward else None
+            out.append(
+                (leader.sysid, ap.velocity_setpoint(leader.sysid, ms, vel, acc, hold_yaw=False))
+            )
+        if not leader.fresh(now, self.gcs.stale_timeout):
+            if not self._leader_stale:
+                log.warning("leader is stale: followers hold")
+                self._leader_stale = True
+            for f in self.followers:
+                msg = ap.velocity_setpoint(f.sysid, ms, np.zeros(3))
+                self._follower_out[f.sysid] = msg
+                out.append((f.sysid, msg))
+        elif now - self._last_cycle > 2.5 / self.gcs.rate:
+            # leader telemetry slower than the setpoint rate: keep the followers' stream alive
+            out += [(sysid, msg) for sysid, msg in self._follower_out.items()]
+        return out
+
+    def _hold_altitude(self, s: VehicleState) -> float:
+        """Vertical speed that keeps a vehicle at its takeoff altitude, m/s (NED, down +)."""
+        task = self.tasks[s.sysid]
+        if s.local_pos is None or task.ground_z is None:
+            return 0.0
+        target = task.ground_z - s.vehicle.takeoff_altitude
+        v = self.params.vertical_kp * (target - float(s.local_pos[2]))
+        return float(np.clip(v, -self.params.max_climb, self.params.max_climb))
+
+    # ---- ending -------------------------------------------------------------------------
+    def shutdown(self, now: float) -> list[Outgoing]:
+        """Leave every vehicle holding (zero velocity, then the autopilot's hold mode)."""
+        if self.phase in (Phase.END, Phase.DONE):
+            return self._end(now, True)
+        self.end_reason = "shutdown"
+        self._set_phase(Phase.END, now, "shutdown: every vehicle holds")
+        return self._end(now, True, action="hold")
+
+    def _end(self, now: float, setpoint_due: bool, action: str | None = None) -> list[Outgoing]:
+        action = action or ("hold" if self.end_reason == "shutdown" else self.mission.end_action)
+        out: list[Outgoing] = []
+        flying = [s for s in self._commanded() if s.armed]
+        ask = now >= self._end_next_try
+        if ask:
+            self._end_next_try = now + MODE_RETRY
+        ms = self._ms(now)
+        settled = True
+        for s in flying:
+            d = self._dialect(s)
+            mode = d.land if action == "land" else d.hold
+            if s.custom_mode != mode:
+                settled = False
+                if setpoint_due:  # zero velocity until the hold mode takes over
+                    out.append((s.sysid, ap.velocity_setpoint(s.sysid, ms, np.zeros(3))))
+                if ask:
+                    label = "mode " + d.mode_name(mode)
+                    self.commands.submit(s.sysid, d.set_mode(s.sysid, mode), label)
+            elif action == "land":
+                settled = False  # landed once disarmed
+        if settled or now - self.phase_since > END_TIMEOUT:
+            if not settled:
+                log.warning("end action not confirmed by every vehicle after %g s", END_TIMEOUT)
+            self._set_phase(Phase.DONE, now, self.end_reason)
+        return out
+
+    # ---- reporting ----------------------------------------------------------------------
+    def status(self, now: float) -> list[str]:
+        """One line per vehicle: name, sysid, flavour, mode, armed, step, slot error."""
+        lines = [f"[{now:7.1f} s] {self.phase.value}" + self._progress(now)]
+        errors = {f.sysid: e for f, e in zip(self.followers, self.last_errors, strict=True)}
+        for s in self.fleet.vehicles.values():
+            d = self._dialect(s)
+            mode = d.mode_name(s.custom_mode) if s.heartbeat_at is not None else "-"
+            err = errors.get(s.sysid)
+            err_txt = f"{err:5.2f} m" if err is not None and math.isfinite(err) else "   -   "
+            fresh = "" if s.fresh(now, self.gcs.stale_timeout) else " stale"
+            lines.append(
+                f"  {s.name:<10} {s.sysid:>3} {s.flavour or '?':<9} {mode:<12} "
+                f"{'ARMED' if s.armed else 'disarmed':<8} {self.tasks[s.sysid].step.value:<9} "
+                f"{err_txt}{fresh}"
+            )
+        return lines
+
+    def _progress(self, now: float) -> str:
+        if self.phase != Phase.FORMATION:
+            return ""
+        t_rel = now - self.formation_start
+        label = self.profile.at(t_rel).label if self.profile is not None else "external leader"
+        worst = np.nanmax(self.last_errors) if np.isfinite(self.last_errors).any() else math.nan
+        return f"  t+{t_rel:5.1f}/{self.mission.flight_duration:g} s  {label}  worst {worst:.2f} m"
+
+    def summary(self) -> dict:
+        """Result of the flight: phase reached, why it ended, the formation figures."""
+        return {
+            "phase": self.phase.value,
+            "end_reason": self.end_reason,
+            "formation": self.metrics.summary(),
+            "vehicles": {
+                s.name: {
+                    "sysid": s.sysid,
+                    "flavour": s.flavour,
+                    "rejected": s.rejected,
+                    "position_updates": s.position_updates,
+                }
+                for s in self.fleet.vehicles.values()
+            },
+            "strangers": dict(self.fleet.strangers),
+            "other_components": {
+                f"{a}/{b}": n for (a, b), n in self.fleet.other_components.items()
+            },
+        }

@@ -1,0 +1,156 @@
+"""Formation figures: time to form, slot error per phase and per follower, separation.
+
+``FlightMetrics`` takes one sample per control cycle (time since the
+formation phase started, the leader's profile segment, every follower's slot
+error, every vehicle's position) and summarises them the way the paper and
+the issue state their figures:
+
+* **time to form**: the first time every follower is within ``tolerance``
+  (0.3 m) of its slot and stays there for ``hold`` (3 s);
+* **kept** figures (``rms``, ``peak`` per phase and per follower): from the
+  moment the formation is formed, but not before the paper's 7 s
+  (``deadline``), when the paper has it formed: keeping the formation, not
+  forming it. ``rms_all`` and ``peak_all`` cover every sample;
+* **minimum separation** between any two vehicles, leader included, over the
+  whole formation phase.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: A follower is "in its slot" within this distance, m (the issue's 0.3 m).
+FORM_TOLERANCE = 0.3
+#: ... and formed once every follower has stayed in its slot this long, s.
+FORM_HOLD = 3.0
+#: The paper forms in about 7 s; keeping figures start no earlier, s.
+FORM_DEADLINE = 7.0
+
+
+@dataclass
+class FlightMetrics:
+    """Slot errors (m) and positions (common frame NED, m) sampled during the formation phase."""
+
+    followers: list[str]
+    vehicles: list[str]
+    tolerance: float = FORM_TOLERANCE
+    hold: float = FORM_HOLD
+    deadline: float = FORM_DEADLINE
+    t: list[float] = field(default_factory=list)
+    segment: list[int] = field(default_factory=list)
+    label: list[str] = field(default_factory=list)
+    errors: list[np.ndarray] = field(default_factory=list)
+    min_sep: list[float] = field(default_factory=list)
+    min_pair: list[tuple[int, int]] = field(default_factory=list)
+
+    def add(
+        self, t: float, segment: int, label: str, errors: np.ndarray, positions: np.ndarray
+    ) -> None:
+        """One sample: errors (M,) m, NaN where unknown; positions (N, 3), NaN rows unknown."""
+        self.t.append(t)
+        self.segment.append(segment)
+        self.label.append(label)
+        self.errors.append(np.asarray(errors, dtype=float).copy())
+        sep, pair = min_separation(positions)
+        self.min_sep.append(sep)
+        self.min_pair.append(pair)
+
+    def time_to_form(self) -> float | None:
+        """First time every follower is within tolerance and stays so for ``hold`` s, s."""
+        if not self.t:
+            return None
+        t = np.array(self.t)
+        inside = np.all(
+            np.nan_to_num(np.array(self.errors), nan=math.inf) <= self.tolerance, axis=1
+        )
+        start = None
+        for k in range(len(t)):
+            if not inside[k]:
+                start = None
+                continue
+            if start is None:
+                start = k
+            if t[k] - t[start] >= self.hold:
+                return float(t[start])
+        return None
+
+    def summary(self) -> dict:
+        """The figures as plain data (JSON-ready)."""
+        if not self.t:
+            return {"samples": 0}
+        t = np.array(self.t)
+        err = np.array(self.errors)
+        formed = self.time_to_form()
+        kept_from = max(formed, self.deadline) if formed is not None else math.inf
+        out: dict = {
+            "samples": len(t),
+            "duration": float(t[-1] - t[0]),
+            "time_to_form": formed,
+            "kept_from": kept_from if formed is not None else None,
+        }
+        after = t >= kept_from
+        out["max_error_kept"] = _peak(err[after]) if after.any() else None
+        phases = []
+        seg = np.array(self.segment)
+        for s in sorted(set(self.segment)):
+            rows = seg == s
+            label = self.label[int(np.argmax(rows))]
+            settled = rows & after
+            phases.append(
+                {
+                    "segment": s,
+                    "label": label,
+                    "start": float(t[rows][0]),
+                    "end": float(t[rows][-1]),
+                    "rms": _rms(err[settled]) if settled.any() else None,
+                    "peak": _peak(err[settled]) if settled.any() else None,
+                    "rms_all": _rms(err[rows]),
+                    "peak_all": _peak(err[rows]),
+                }
+            )
+        out["phases"] = phases
+        out["followers"] = {
+            name: {
+                "rms": _rms(err[after, i]) if after.any() else None,
+                "peak": _peak(err[after, i]) if after.any() else None,
+                "peak_all": _peak(err[:, i]),
+            }
+            for i, name in enumerate(self.followers)
+        }
+        k = int(np.nanargmin(self.min_sep)) if np.isfinite(self.min_sep).any() else None
+        if k is not None:
+            i, j = self.min_pair[k]
+            out["min_separation"] = {
+                "distance": float(self.min_sep[k]),
+                "t": float(t[k]),
+                "between": [self.vehicles[i], self.vehicles[j]],
+            }
+        else:
+            out["min_separation"] = None
+        return out
+
+
+def min_separation(positions: np.ndarray) -> tuple[float, tuple[int, int]]:
+    """Smallest distance between two known positions (rows with NaN are skipped), m."""
+    p = np.asarray(positions, dtype=float)
+    known = np.flatnonzero(np.all(np.isfinite(p), axis=1))
+    if len(known) < 2:
+        return math.nan, (-1, -1)
+    q = p[known]
+    d = np.linalg.norm(q[:, None, :] - q[None, :, :], axis=2)
+    np.fill_diagonal(d, math.inf)
+    a, b = np.unravel_index(int(np.argmin(d)), d.shape)
+    return float(d[a, b]), (int(known[a]), int(known[b]))
+
+
+def _rms(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(x * x))) if x.size else None
+
+
+def _peak(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(np.max(x)) if x.size else None

@@ -1,0 +1,168 @@
+"""The ground station put together: the I/O-free core, and the live asyncio runner around it.
+
+``GroundStation`` is the core: decoded messages in, encoded MAVLink 2 frames
+out (from the GCS's sysid, component 190), everything in and out recorded to
+the tlog. It is what the live runner, the offline runner (mission/run.py)
+and offline replay (gcs/replay.py) all drive, each with its own clock.
+
+``run_live`` opens the links, feeds the core on the wall clock x speedup,
+prints a status block about once a second, and on a stop request (SIGINT,
+SIGTERM) leaves every vehicle holding before it returns the summary.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import sys
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import TextIO
+
+from gcs.clock import WallClock
+from gcs.link import Link, make_link
+from gcs.manager import Manager, Outgoing, Phase
+from gcs.recorder import Recorder
+from mission.model import Mission
+from mission.wire import FrameEncoder, Message, mavlink
+
+log = logging.getLogger("gcs.station")
+
+#: Supervisor ticks per setpoint period.
+TICKS_PER_SETPOINT = 4
+#: Wall seconds given to the vehicles to confirm their hold mode on shutdown.
+SHUTDOWN_GRACE = 3.0
+
+
+class GroundStation:
+    """The GCS core: manager, encoder and recorder, with no I/O of its own."""
+
+    def __init__(self, mission: Mission, recorder: Recorder | None = None) -> None:
+        self.mission = mission
+        self.manager = Manager(mission)
+        self.encoder = FrameEncoder(mission.gcs.sysid, mavlink.MAV_COMP_ID_MISSIONPLANNER)
+        self.recorder = recorder
+
+    @property
+    def done(self) -> bool:
+        return self.manager.phase in (Phase.DONE, Phase.FAILED)
+
+    def receive(self, msg: Message, frame: bytes, now: float) -> list[tuple[int, bytes]]:
+        """A frame heard at GCS time ``now``; returns (sysid, frame) to send."""
+        if self.recorder is not None:
+            self.recorder.write(frame, now)
+        return self._encode(self.manager.on_message(msg, now), now)
+
+    def tick(self, now: float) -> list[tuple[int, bytes]]:
+        return self._encode(self.manager.tick(now), now)
+
+    def shutdown(self, now: float) -> list[tuple[int, bytes]]:
+        return self._encode(self.manager.shutdown(now), now)
+
+    def _encode(self, outgoing: Iterable[Outgoing], now: float) -> list[tuple[int, bytes]]:
+        out = []
+        for sysid, msg in outgoing:
+            frame = self.encoder.encode(msg)
+            if self.recorder is not None:
+                self.recorder.write(frame, now)
+            out.append((sysid, frame))
+        return out
+
+    def close(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
+
+
+async def run_live(
+    mission: Mission,
+    *,
+    links: Sequence[str] | None = None,
+    tlog: str | Path | None = None,
+    speedup: float = 1.0,
+    stop: asyncio.Event | None = None,
+    status: TextIO | None = sys.stdout,
+) -> dict:
+    """Fly ``mission`` over real links until it is done or ``stop`` is set; returns the summary.
+
+    ``links`` replaces every link of the mission (its ``gcs.links`` and the
+    vehicles' own connections).
+    """
+    stop = stop or asyncio.Event()
+    clock = WallClock(speedup)
+    recorder = Recorder(tlog, clock.epoch) if tlog is not None else None
+    core = GroundStation(mission, recorder)
+    routes: dict[int, Link] = {}
+    opened: list[Link] = []
+
+    def send(frames: list[tuple[int, bytes]]) -> None:
+        for sysid, frame in frames:
+            link = routes.get(sysid)
+            if link is not None:
+                link.send(sysid, frame)
+
+    def on_message(link: Link, msg: Message, frame: bytes) -> None:
+        routes.setdefault(msg.get_srcSystem(), link)
+        send(core.receive(msg, frame, clock.now()))
+
+    names = list(links) if links else [*mission.gcs.links, *_vehicle_links(mission)]
+    try:
+        for name in dict.fromkeys(names):
+            link = make_link(name, on_message)
+            await link.open()
+            opened.append(link)
+            log.info("listening on %s", link.name)
+        period = 1.0 / (mission.gcs.rate * TICKS_PER_SETPOINT)
+        next_status = 0.0
+        loop = asyncio.get_running_loop()
+        while not core.done and not stop.is_set():
+            send(core.tick(clock.now()))
+            if status is not None and loop.time() >= next_status:
+                next_status = loop.time() + 1.0
+                print("\n".join(core.manager.status(clock.now())), file=status, flush=True)
+            await asyncio.sleep(clock.wall_delay(period))
+        if not core.done:
+            send(core.shutdown(clock.now()))
+            deadline = loop.time() + SHUTDOWN_GRACE
+            while not core.done and loop.time() < deadline:
+                await asyncio.sleep(clock.wall_delay(period))
+                send(core.tick(clock.now()))
+    finally:
+        for link in opened:
+            link.close()
+        core.close()
+    summary = core.manager.summary()
+    summary["links"] = {link.name: link.stats.as_dict() for link in opened}
+    if status is not None:
+        print(format_summary(summary), file=status, flush=True)
+    return summary
+
+
+def _vehicle_links(mission: Mission) -> list[str]:
+    return [v.connection for v in mission.vehicles if v.connection is not None]
+
+
+def format_summary(summary: dict) -> str:
+    """The end-of-flight summary as text: time to form, errors per phase, separation, counters."""
+    f = summary.get("formation", {})
+    lines = [f"== summary: {summary.get('phase')} ({summary.get('end_reason')})"]
+    ttf = f.get("time_to_form")
+    lines.append(f"time to form: {ttf:.1f} s" if ttf is not None else "time to form: not formed")
+    for p in f.get("phases", []):
+        rms, peak = p["rms"], p["peak"]
+        txt = f"rms {rms:.3f} m  peak {peak:.3f} m" if rms is not None else "(before formed)"
+        lines.append(f"  {p['start']:5.1f}-{p['end']:5.1f} s  {p['label']:<20} {txt}")
+    sep = f.get("min_separation")
+    if sep:
+        lines.append(
+            f"minimum separation: {sep['distance']:.2f} m at {sep['t']:.1f} s "
+            f"({sep['between'][0]} - {sep['between'][1]})"
+        )
+    for name, c in summary.get("links", {}).items():
+        lines.append(
+            f"link {name}: {c['packets']} packets in, {c['sent']} out, dropped {c['dropped']} "
+            f"(bad crc {c['bad_crc']}, unknown id {c['unknown_id']}, truncated {c['truncated']}, "
+            f"rejected {c['rejected']}), garbage bytes {c['garbage_bytes']}"
+        )
+    if summary.get("strangers"):
+        lines.append(f"systems not in the mission: {summary['strangers']}")
+    return "\n".join(lines)

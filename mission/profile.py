@@ -1,0 +1,167 @@
+"""A scripted leader profile: the mission's segment list as velocity and acceleration over time.
+
+Pure and closed-form: ``LeaderProfile.at(t)`` gives the commanded horizontal
+velocity (north, east) m/s and acceleration m/s² at ``t`` seconds into the
+formation phase, and the label of the segment flying then. The GCS drives a
+scripted leader with it; the loader uses it to check a profile.
+
+Each segment's (forward, right) components are in the course frame at the
+segment's start (the direction of travel; when stopped, the last course,
+initially the mission's heading). A turn rotates the velocity at a rate
+positive to the right (clockwise seen from above); a turn given by radius
+has the rate speed / radius. With ``ramp`` the turn rate rises linearly from
+zero over ``ramp`` seconds at the start and falls back to zero over the last
+``ramp`` seconds, so the turn angle is rate x (duration - ramp).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mission.model import Leader, Segment
+
+_MOVING = 0.1  # m/s: below this the course is not taken from the velocity
+
+
+class ProfileError(ValueError):
+    """A profile that cannot be flown; ``segment`` is the index of the segment at fault."""
+
+    def __init__(self, segment: int, problem: str) -> None:
+        super().__init__(f"segment {segment}: {problem}")
+        self.segment = segment
+        self.problem = problem
+
+
+def _rot(psi: float) -> np.ndarray:
+    c, s = math.cos(psi), math.sin(psi)
+    return np.array([[c, -s], [s, c]])
+
+
+@dataclass(frozen=True)
+class _Piece:
+    segment: Segment
+    start: float  # s
+    v0: np.ndarray  # (2,) north, east at the start
+    course: float  # rad, course frame of the segment
+    rate: float  # rad/s (turns)
+
+
+@dataclass(frozen=True)
+class LeaderCommand:
+    """What the profile asks of the leader at one instant (NED horizontal, SI)."""
+
+    vel: np.ndarray  # (2,)
+    acc: np.ndarray  # (2,)
+    label: str
+    index: int  # segment index; len(segments) once the profile is over
+
+
+class LeaderProfile:
+    """A scripted leader profile (mission.model.Leader), evaluated in closed form."""
+
+    def __init__(self, leader: Leader) -> None:
+        """Raises ProfileError for a radius turn of a stopped leader."""
+        self.pieces: list[_Piece] = []
+        t = 0.0
+        v = np.zeros(2)
+        course = leader.heading
+        for seg in leader.segments:
+            speed = float(np.linalg.norm(v))
+            if speed > _MOVING:
+                course = math.atan2(v[1], v[0])
+            if seg.kind == "constant" and seg.velocity is not None:
+                v = _rot(course) @ np.array(seg.velocity, dtype=float)
+            elif seg.kind == "hold":
+                v = np.zeros(2)
+            rate = 0.0
+            if seg.kind == "turn":
+                if seg.rate is not None:
+                    rate = seg.rate
+                else:
+                    if float(np.linalg.norm(v)) < _MOVING:
+                        raise ProfileError(len(self.pieces), "a radius turn needs a moving leader")
+                    sign = 1.0 if seg.direction == "right" else -1.0
+                    rate = sign * float(np.linalg.norm(v)) / seg.radius
+            piece = _Piece(seg, t, v.copy(), course, rate)
+            self.pieces.append(piece)
+            v = self._velocity(piece, seg.duration)
+            if seg.kind == "turn":
+                course += self._angle(piece, seg.duration)
+            t += seg.duration
+        self.duration = t
+        self.final_velocity = v
+
+    @staticmethod
+    def _rate(piece: _Piece, tau: float) -> float:
+        """Turn rate ``tau`` s into a turn, rad/s (ramped at both ends)."""
+        ramp, end = piece.segment.ramp, piece.segment.duration
+        if ramp <= 0.0:
+            return piece.rate
+        return piece.rate * min(1.0, tau / ramp, (end - tau) / ramp)
+
+    @staticmethod
+    def _angle(piece: _Piece, tau: float) -> float:
+        """Angle turned ``tau`` s into a turn, rad: the integral of ``_rate``."""
+        w, ramp, end = piece.rate, piece.segment.ramp, piece.segment.duration
+        if ramp <= 0.0:
+            return w * tau
+        if tau <= ramp:
+            return w * tau * tau / (2.0 * ramp)
+        if tau <= end - ramp:
+            return w * (tau - 0.5 * ramp)
+        left = end - tau
+        return w * (end - ramp) - w * left * left / (2.0 * ramp)
+
+    @classmethod
+    def _velocity(cls, piece: _Piece, tau: float) -> np.ndarray:
+        seg = piece.segment
+        if seg.kind == "accelerate":
+            return piece.v0 + _rot(piece.course) @ np.array(seg.accel, dtype=float) * tau
+        if seg.kind == "turn":
+            return _rot(cls._angle(piece, tau)) @ piece.v0
+        return piece.v0.copy()
+
+    @classmethod
+    def _acceleration(cls, piece: _Piece, tau: float, v: np.ndarray) -> np.ndarray:
+        seg = piece.segment
+        if seg.kind == "accelerate":
+            return _rot(piece.course) @ np.array(seg.accel, dtype=float)
+        if seg.kind == "turn":
+            return cls._rate(piece, tau) * np.array([-v[1], v[0]])
+        return np.zeros(2)
+
+    def at(self, t: float) -> LeaderCommand:
+        """The command ``t`` s into the profile (before 0: its start; after its end: stop)."""
+        if t >= self.duration or not self.pieces:
+            return LeaderCommand(np.zeros(2), np.zeros(2), "end", len(self.pieces))
+        t = max(t, 0.0)
+        index = len(self.pieces) - 1
+        for i, piece in enumerate(self.pieces):
+            if t < piece.start + piece.segment.duration:
+                index = i
+                break
+        piece = self.pieces[index]
+        tau = t - piece.start
+        v = self._velocity(piece, tau)
+        label = piece.segment.label or piece.segment.kind
+        return LeaderCommand(v, self._acceleration(piece, tau, v), label, index)
+
+    def max_speed(self) -> tuple[float, int]:
+        """Highest commanded speed, m/s, and the segment reaching it (peaks are at segment ends)."""
+        best, where = 0.0, 0
+        for i, piece in enumerate(self.pieces):
+            for v in (piece.v0, self._velocity(piece, piece.segment.duration)):
+                speed = float(np.linalg.norm(v))
+                if speed > best + 1e-12:
+                    best, where = speed, i
+        return best, where
+
+    def labels(self) -> list[tuple[float, float, str]]:
+        """(start, end, label) of every segment, s."""
+        return [
+            (p.start, p.start + p.segment.duration, p.segment.label or p.segment.kind)
+            for p in self.pieces
+        ]

@@ -1,0 +1,323 @@
+"""The formation law (gcs/formation.py) against closed forms and invariants."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gcs import formation as law
+from gcs.formation import Followers, FormationInputError, LawState, Leader
+from mission.model import Formation, Gains
+
+P = Formation()
+SLOTS = np.array([[-1.0, -1.0, 0.0], [-2.0, -2.0, 0.0], [-1.0, 1.0, 0.0], [-2.0, 2.0, 0.0]])
+
+
+def on_slots(leader_pos, course, slots=SLOTS):
+    """Follower positions exactly on their slots for a leader at leader_pos with this course."""
+    r = law.rotation(course)
+    pos = np.empty((len(slots), 3))
+    pos[:, :2] = leader_pos[:2] + slots[:, :2] @ r.T
+    pos[:, 2] = leader_pos[2] + slots[:, 2]
+    return pos
+
+
+def followers(pos, vel=None, slots=SLOTS, fresh=True):
+    n = len(slots)
+    vel = np.zeros((n, 3)) if vel is None else vel
+    return Followers(pos, vel, slots, np.full(n, fresh))
+
+
+def run_steady_turn(speed, radius, seconds=20.0, rate_hz=20.0, params=P):
+    """A leader on a right turn (clockwise seen from above); followers kept on their slots."""
+    omega = speed / radius
+    state = LawState()
+    cmd = None
+    for k in range(int(seconds * rate_hz) + 1):
+        t = k / rate_hz
+        psi = omega * t
+        lp = np.array([radius * math.sin(psi), radius * (1 - math.cos(psi)), -3.0])
+        lv = np.array([speed * math.cos(psi), speed * math.sin(psi), 0.0])
+        f = followers(on_slots(lp, psi))
+        cmd, state = law.step(params, state, Leader(t, lp, lv, psi), f)
+    return cmd, state, omega
+
+
+def test_zero_error_command_is_the_feedforward():
+    lv = np.array([2.0, 0.5, 0.0])
+    lp = np.array([10.0, 5.0, -3.0])
+    course = math.atan2(lv[1], lv[0])
+    state = LawState()
+    for k in range(3):
+        t = 0.05 * k
+        cmd, state = law.step(
+            P, state, Leader(t, lp + lv * t, lv, course), followers(on_slots(lp + lv * t, course))
+        )
+    assert np.allclose(cmd.error, 0.0, atol=1e-12)
+    assert np.allclose(cmd.vel, lv, atol=1e-12)  # straight flight: dp*/dt = v_L
+    assert np.allclose(cmd.acc, 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize(("speed", "radius"), [(2.0, 10.0), (1.5, 5.0), (3.0, 30.0), (1.2, 1.5)])
+def test_steady_right_turn_matches_the_closed_form(speed, radius):
+    cmd, state, omega = run_steady_turn(speed, radius)
+    assert state.course_rate == pytest.approx(omega, rel=1e-9)
+    f, r = SLOTS[:, 0], SLOTS[:, 1]
+    expected = speed * np.sqrt((1 - r / radius) ** 2 + (f / radius) ** 2)
+    got = np.linalg.norm(cmd.vel[:, :2], axis=1)
+    assert np.allclose(got, expected, rtol=1e-9)
+    if radius > 2 * np.abs(r).max():
+        # the outer (left, r < 0) followers are faster than the leader, the inner slower (Fig. 11)
+        assert np.all(got[r < 0] > speed) and np.all(got[r > 0] < speed)
+
+
+def test_inner_follower_reverses_in_a_tight_turn():
+    slots = np.array([[0.0, 3.0, 0.0]])  # 3 m right of a leader turning right on a 2 m radius
+    speed, radius = 1.5, 2.0
+    omega = speed / radius
+    state = LawState()
+    for k in range(401):
+        t = k / 20
+        psi = omega * t
+        lp = np.array([radius * math.sin(psi), radius * (1 - math.cos(psi)), -3.0])
+        lv = np.array([speed * math.cos(psi), speed * math.sin(psi), 0.0])
+        cmd, state = law.step(
+            P, state, Leader(t, lp, lv, psi), followers(on_slots(lp, psi, slots), slots=slots)
+        )
+    along = cmd.vel[0, :2] @ lv[:2] / speed
+    assert along < 0  # moves backwards along the leader's course
+    assert np.linalg.norm(cmd.vel[0, :2]) == pytest.approx(speed * abs(1 - 3 / radius), rel=1e-9)
+
+
+def test_turn_acceleration_feedforward_is_centripetal():
+    speed, radius = 2.0, 10.0
+    cmd, _, omega = run_steady_turn(speed, radius, seconds=30)
+    # slot acceleration magnitude ω²·|distance from the turn centre|
+    f, r = SLOTS[:, 0], SLOTS[:, 1]
+    expected = omega**2 * np.sqrt((radius - r) ** 2 + f**2)
+    assert np.allclose(np.linalg.norm(cmd.acc[:, :2], axis=1), expected, rtol=0.02)
+
+
+def test_error_is_in_the_leader_frame():
+    lp = np.array([0.0, 0.0, -3.0])
+    lv = np.array([0.0, 2.0, 0.0])  # flying east: forward = east, right = south
+    pos = on_slots(lp, math.pi / 2)
+    pos[0, :2] += [0.0, -0.5]  # 0.5 m west of its slot: slot is 0.5 m ahead
+    pos[1, :2] += [0.3, 0.0]  # 0.3 m north of its slot: slot is 0.3 m to the right
+    cmd, _ = law.step(P, LawState(), Leader(0.0, lp, lv, math.pi / 2), followers(pos))
+    assert cmd.error[0] == pytest.approx([0.5, 0.0], abs=1e-12)
+    assert cmd.error[1] == pytest.approx([0.0, 0.3], abs=1e-12)
+
+
+def scene(data):
+    rng = np.random.default_rng(data)
+    lp = rng.uniform(-50, 50, 3)
+    lv = np.append(rng.uniform(-4, 4, 2), rng.uniform(-0.5, 0.5))
+    pos = on_slots(lp, math.atan2(lv[1], lv[0])) + rng.normal(0, 2, (4, 3))
+    vel = rng.normal(0, 1, (4, 3))
+    return lp, lv, pos, vel
+
+
+def rot3(theta):
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def run_scene(lp, lv, pos, vel, yaw, steps=5):
+    state = LawState()
+    out = []
+    for k in range(steps):
+        t = 0.05 * k
+        cmd, state = law.step(
+            P, state, Leader(t, lp + lv * t, lv, yaw), followers(pos + vel * t, vel)
+        )
+        out.append(cmd)
+    return out
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.integers(0, 2**32 - 1),
+    st.floats(-math.pi, math.pi),
+    st.floats(-1e3, 1e3),
+    st.floats(-1e3, 1e3),
+)
+def test_rotation_and_translation_invariance(seed, theta, dx, dy):
+    lp, lv, pos, vel = scene(seed)
+    yaw = 0.3
+    base = run_scene(lp, lv, pos, vel, yaw)
+    rm = rot3(theta)
+    shift = np.array([dx, dy, 0.0])
+    moved = run_scene(rm @ lp + shift, rm @ lv, pos @ rm.T + shift, vel @ rm.T, yaw + theta)
+    for a, b in zip(base, moved, strict=True):
+        assert np.allclose(b.vel, a.vel @ rm.T, atol=1e-7)
+        assert np.allclose(b.acc, a.acc @ rm.T, atol=1e-7)
+        assert np.allclose(b.error, a.error, atol=1e-7)
+
+
+def test_speed_is_saturated_and_acceleration_limited():
+    lp = np.array([0.0, 0.0, -3.0])
+    lv = np.zeros(3)
+    pos = on_slots(lp, 0.0) + np.array([100.0, 0.0, 0.0])
+    state = LawState()
+    prev = np.zeros((4, 3))
+    for k in range(200):
+        cmd, state = law.step(P, state, Leader(0.05 * k, lp, lv, 0.0), followers(pos))
+        horizontal = np.linalg.norm(cmd.vel[:, :2], axis=1)
+        assert np.all(horizontal <= P.max_speed + 1e-9)
+        if k:
+            assert np.all(
+                np.linalg.norm(cmd.vel[:, :2] - prev[:, :2], axis=1) <= P.max_accel * 0.05 + 1e-9
+            )
+        prev = cmd.vel
+    assert np.allclose(horizontal, P.max_speed)
+    assert np.all(cmd.saturated)
+
+
+def test_anti_windup_integrator_does_not_grow_while_saturated():
+    lp = np.array([0.0, 0.0, -3.0])
+    pos = on_slots(lp, 0.0) + np.array([50.0, 0.0, 0.0])
+    state = LawState()
+    for k in range(400):
+        _, state = law.step(P, state, Leader(0.05 * k, lp, np.zeros(3), 0.0), followers(pos))
+    assert np.all(np.abs(state.integral) < 1e-9)
+
+
+def test_integrator_is_bounded():
+    p = replace(
+        P, forward=Gains(0.05, 0.5), lateral=Gains(0.05, 0.5), max_speed=50.0, max_accel=50.0
+    )
+    lp = np.array([0.0, 0.0, -3.0])
+    pos = on_slots(lp, 0.0) + np.array([1.0, 0.0, 0.0])
+    state = LawState()
+    for k in range(2000):
+        _, state = law.step(p, state, Leader(0.05 * k, lp, np.zeros(3), 0.0), followers(pos))
+    assert np.allclose(np.abs(state.integral[:, 0]), p.integrator_limit)
+
+
+def test_integrator_resets_when_a_follower_rejoins():
+    lp = np.array([0.0, 0.0, -3.0])
+    pos = on_slots(lp, 0.0) + np.array([0.5, 0.0, 0.0])
+    state = LawState()
+    for k in range(100):
+        _, state = law.step(P, state, Leader(0.05 * k, lp, np.zeros(3), 0.0), followers(pos))
+    assert np.all(np.abs(state.integral[:, 0]) > 0.1)
+    gone = Followers(pos, np.zeros((4, 3)), SLOTS, np.array([True, False, True, True]))
+    cmd, state = law.step(P, state, Leader(5.0, lp, np.zeros(3), 0.0), gone)
+    assert not cmd.valid[1] and np.all(cmd.vel[1] == 0.0)
+    cmd, state = law.step(P, state, Leader(5.05, lp, np.zeros(3), 0.0), followers(pos))
+    assert abs(state.integral[1, 0]) <= 0.5 * 0.05  # reset: at most one step's worth
+    assert abs(state.integral[0, 0]) > 0.1
+
+
+def test_course_is_frozen_at_low_speed_with_hysteresis():
+    lp = np.array([0.0, 0.0, -3.0])
+    rng = np.random.default_rng(1)
+    state = LawState()
+    yaw = 0.7
+    for k in range(200):  # hovering leader, noisy velocity: the course must not move
+        lv = np.append(rng.normal(0, 0.2, 2), 0.0)
+        cmd, state = law.step(P, state, Leader(0.05 * k, lp, lv, yaw), followers(on_slots(lp, yaw)))
+        assert cmd.course == pytest.approx(yaw)
+        assert cmd.course_rate == 0.0
+    # speeds between the thresholds do not make it trusted ...
+    cmd, state = law.step(
+        P, state, Leader(10.0, lp, np.array([0.0, 0.8, 0.0]), yaw), followers(on_slots(lp, yaw))
+    )
+    assert cmd.course == pytest.approx(yaw)
+    # ... above the trust speed it follows the velocity ...
+    cmd, state = law.step(
+        P, state, Leader(10.05, lp, np.array([0.0, 1.2, 0.0]), yaw), followers(on_slots(lp, yaw))
+    )
+    assert cmd.course == pytest.approx(math.pi / 2)
+    # ... and stays trusted down to the freeze speed
+    cmd, state = law.step(
+        P, state, Leader(10.1, lp, np.array([0.6, 0.0, 0.0]), yaw), followers(on_slots(lp, yaw))
+    )
+    assert cmd.course == pytest.approx(0.0)
+    cmd, state = law.step(
+        P, state, Leader(10.15, lp, np.array([0.0, 0.4, 0.0]), yaw), followers(on_slots(lp, yaw))
+    )
+    assert cmd.course == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_leader_is_refused(bad):
+    lp = np.array([0.0, bad, -3.0])
+    with pytest.raises(FormationInputError, match="not finite"):
+        law.step(
+            P, LawState(), Leader(0.0, lp, np.zeros(3), 0.0), followers(on_slots(np.zeros(3), 0.0))
+        )
+    with pytest.raises(FormationInputError, match="not finite"):
+        law.step(
+            P,
+            LawState(),
+            Leader(bad, np.zeros(3), np.zeros(3), 0.0),
+            followers(on_slots(np.zeros(3), 0.0)),
+        )
+
+
+def test_non_finite_follower_gets_no_command():
+    pos = on_slots(np.zeros(3), 0.0)
+    pos[2, 0] = math.nan
+    cmd, _ = law.step(P, LawState(), Leader(0.0, np.zeros(3), np.zeros(3), 0.0), followers(pos))
+    assert list(cmd.valid) == [True, True, False, True]
+    assert np.all(cmd.vel[2] == 0.0) and np.all(np.isfinite(cmd.vel))
+
+
+def test_time_going_backwards_is_refused():
+    state = LawState()
+    _, state = law.step(
+        P, state, Leader(1.0, np.zeros(3), np.zeros(3), 0.0), followers(on_slots(np.zeros(3), 0.0))
+    )
+    with pytest.raises(FormationInputError, match="backwards"):
+        law.step(
+            P,
+            state,
+            Leader(0.5, np.zeros(3), np.zeros(3), 0.0),
+            followers(on_slots(np.zeros(3), 0.0)),
+        )
+
+
+def test_same_input_gives_the_same_output():
+    lp, lv, pos, vel = scene(7)
+    a = run_scene(lp, lv, pos, vel, 0.1, steps=20)
+    b = run_scene(lp, lv, pos, vel, 0.1, steps=20)
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(x.vel, y.vel) and np.array_equal(x.acc, y.acc)
+
+
+def test_altitude_channel_and_yaw_modes():
+    lp = np.array([0.0, 0.0, -3.0])
+    slots = SLOTS.copy()
+    slots[0, 2] = -1.0  # 1 m above the leader
+    pos = on_slots(lp, 0.0, slots)
+    pos[0, 2] = -3.0
+    f = Followers(pos, np.zeros((4, 3)), slots, np.ones(4, bool))
+    cmd, _ = law.step(P, LawState(), Leader(0.0, lp, np.array([0.0, 0.0, -0.2]), 0.0), f)
+    assert cmd.vel[0, 2] == pytest.approx(P.vertical_kp * -1.0 - 0.2)
+    assert cmd.vel[1, 2] == pytest.approx(-0.2)
+    assert np.all(np.isnan(cmd.yaw))
+    cmd, _ = law.step(replace(P, yaw="course"), LawState(), Leader(0.0, lp, np.zeros(3), 0.4), f)
+    assert np.allclose(cmd.yaw, 0.4)
+
+
+def test_lead_time_predicts_everyone_so_a_steady_formation_is_unchanged():
+    lp = np.zeros(3)
+    lv = np.array([2.0, 0.0, 0.0])
+    pos = on_slots(lp, 0.0)
+    vel = np.tile(lv, (4, 1))
+    plain, _ = law.step(P, LawState(), Leader(0.0, lp, lv, 0.0), followers(pos, vel))
+    ahead, _ = law.step(
+        replace(P, lead_time=0.2), LawState(), Leader(0.0, lp, lv, 0.0), followers(pos, vel)
+    )
+    assert np.allclose(ahead.vel, plain.vel) and np.allclose(ahead.error, 0.0)
+    # a follower standing still while the leader moves is further behind 0.2 s from now
+    still, _ = law.step(
+        replace(P, lead_time=0.2), LawState(), Leader(0.0, lp, lv, 0.0), followers(pos)
+    )
+    assert np.all(still.vel[:, 0] > plain.vel[:, 0])
+    assert np.allclose(still.slot_pos, on_slots(lp, 0.0))  # figures: against the slot now
