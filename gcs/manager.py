@@ -341,7 +341,13 @@ class Manager:
                 for s in self.fleet.vehicles.values()
             ]
         )
-        self.metrics.add(t_rel, segment, label, errors, positions)
+        speeds = np.array(
+            [
+                math.hypot(s.local_vel[0], s.local_vel[1]) if s.local_vel is not None else math.nan
+                for s in self.fleet.vehicles.values()
+            ]
+        )
+        self.metrics.add(t_rel, segment, label, errors, positions, speeds)
         return out
 
     # ---- the supervisor ----------------------------------------------------------------

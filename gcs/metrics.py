@@ -12,7 +12,9 @@ the issue state their figures:
   (``deadline``), when the paper has it formed: keeping the formation, not
   forming it. ``rms_all`` and ``peak_all`` cover every sample;
 * **minimum separation** between any two vehicles, leader included, over the
-  whole formation phase.
+  whole formation phase;
+* **mean ground speed** of every vehicle per phase (paper Fig. 11: in a turn
+  the outer followers fly faster than the leader, the inner ones slower).
 """
 
 from __future__ import annotations
@@ -45,12 +47,21 @@ class FlightMetrics:
     errors: list[np.ndarray] = field(default_factory=list)
     min_sep: list[float] = field(default_factory=list)
     min_pair: list[tuple[int, int]] = field(default_factory=list)
+    speeds: list[np.ndarray] = field(default_factory=list)
 
     def add(
-        self, t: float, segment: int, label: str, errors: np.ndarray, positions: np.ndarray
+        self,
+        t: float,
+        segment: int,
+        label: str,
+        errors: np.ndarray,
+        positions: np.ndarray,
+        speeds: np.ndarray,
     ) -> None:
-        """One sample: errors (M,) m, NaN where unknown; positions (N, 3), NaN rows unknown."""
+        """One sample: errors (M,) m, NaN where unknown; positions (N, 3) and ground speeds
+        (N,) m/s of every vehicle, NaN where unknown."""
         self.t.append(t)
+        self.speeds.append(np.asarray(speeds, dtype=float).copy())
         self.segment.append(segment)
         self.label.append(label)
         self.errors.append(np.asarray(errors, dtype=float).copy())
@@ -95,6 +106,7 @@ class FlightMetrics:
         out["max_error_kept"] = _peak(err[after]) if after.any() else None
         phases = []
         seg = np.array(self.segment)
+        speeds = np.array(self.speeds)
         for s in sorted(set(self.segment)):
             rows = seg == s
             label = self.label[int(np.argmax(rows))]
@@ -109,6 +121,9 @@ class FlightMetrics:
                     "peak": _peak(err[settled]) if settled.any() else None,
                     "rms_all": _rms(err[rows]),
                     "peak_all": _peak(err[rows]),
+                    "mean_speed": {
+                        name: _mean(speeds[rows, i]) for i, name in enumerate(self.vehicles)
+                    },
                 }
             )
         out["phases"] = phases
@@ -149,6 +164,11 @@ def min_separation(positions: np.ndarray) -> tuple[float, tuple[int, int]]:
 def _rms(x: np.ndarray) -> float | None:
     x = x[np.isfinite(x)]
     return float(np.sqrt(np.mean(x * x))) if x.size else None
+
+
+def _mean(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(np.mean(x)) if x.size else None
 
 
 def _peak(x: np.ndarray) -> float | None:

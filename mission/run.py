@@ -41,11 +41,19 @@ def fly_offline(
     limit: float | None = None,
     options: Options | None = None,
     on_frame=None,
+    keep=None,
+    stop_when=None,
+    after: float = 0.0,
 ) -> OfflineResult:
     """Fly ``mission`` on simulated vehicles in process; returns the GCS summary.
 
     ``limit`` caps simulated seconds (default: the flight plus five minutes).
     ``on_frame(sim, station)`` is called after every 10 ms frame.
+    ``keep(t, sysid, frame)``, when given, decides whether a vehicle's frame
+    reaches the GCS (fault injection: a link that drops out).
+    ``stop_when(sim, station)`` returning True acts like Ctrl-C on a live GCS:
+    it shuts down (every vehicle left holding) and stops when done.
+    ``after`` s more are simulated once the GCS has stopped (nobody commanding).
     """
     clock = ManualClock(epoch=OFFLINE_EPOCH)
     sim = Simulator(
@@ -73,11 +81,17 @@ def fly_offline(
                         replies += station.receive(msg, raw, clock.t)
             pending = replies
 
+    stopping = False
     try:
         while not station.done and sim.t < limit:
+            if stop_when is not None and not stopping and stop_when(sim, station):
+                stopping = True
+                to_vehicles(station.shutdown(clock.t))
             out = sim.step_frame()
             clock.t = sim.t
-            for _, frame in out:
+            for i, frame in out:
+                if keep is not None and not keep(sim.t, sim.specs[i].sysid, frame):
+                    continue
                 for msg, raw in decoder.feed(frame):
                     to_vehicles(station.receive(msg, raw, clock.t))
             to_vehicles(station.tick(clock.t))
@@ -85,6 +99,11 @@ def fly_offline(
                 on_frame(sim, station)
         if not station.done:
             to_vehicles(station.shutdown(clock.t))
+        end = sim.t + after
+        while sim.t < end - 1e-9:
+            sim.step_frame()
+            if on_frame is not None:
+                on_frame(sim, station)
     finally:
         station.close()
     summary = station.manager.summary()

@@ -1,0 +1,219 @@
+"""The formation manager against simulated vehicles, in process (mission.run.fly_offline).
+
+The same code paths as a live flight (encoded MAVLink both ways), on a
+simulated clock: sequencing per flavour, the paper's figures, and the
+failsafes (leader stale, follower drop-out, shutdown, missing vehicle).
+"""
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mission.loader import load_mission
+from mission.model import Segment
+from mission.run import fly_offline
+from vehicle_sim.autopilot import Options
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = load_mission(ROOT / "mission" / "paper_table3.yaml")
+STRAIGHT = ("uniform", "accelerate forward", "decelerate", "hold")
+GUIDED = {"ardupilot": 4, "px4": 6 << 16}
+HOLD = {"ardupilot": 5, "px4": (4 << 16) | (3 << 24)}
+
+
+def short(mission=PAPER, seconds=20.0, **kw):
+    """The paper's vehicles on a straight 1.5 m/s leg of ``seconds``."""
+    leader = replace(
+        mission.leader,
+        segments=(Segment("constant", seconds, velocity=(1.5, 0.0), label="uniform"),),
+    )
+    return replace(mission, leader=leader, **kw)
+
+
+class Recorder:
+    """on_frame hook: per-frame history of every simulated vehicle and of the manager."""
+
+    def __init__(self):
+        self.rows = []
+
+    def __call__(self, sim, station):
+        m = station.manager
+        t_rel = sim.t - m.formation_start if m.formation_start is not None else None
+        self.rows.append(
+            {
+                "t": sim.t,
+                "t_rel": t_rel,
+                "phase": m.phase,
+                "modes": [ap.mode for ap in sim.autopilots],
+                "armed": [ap.armed for ap in sim.autopilots],
+                "pos": sim.vehicles.pos.copy(),
+                "vel": sim.vehicles.vel.copy(),
+                "setpoint_vel": [
+                    None
+                    if ap.setpoint is None or ap.setpoint.vel is None
+                    else ap.setpoint.vel.copy()
+                    for ap in sim.autopilots
+                ],
+                "errors": m.last_errors.copy(),
+            }
+        )
+
+    def at(self, t_rel):
+        return next(r for r in self.rows if r["t_rel"] is not None and r["t_rel"] >= t_rel)
+
+    def between(self, a, b):
+        return [r for r in self.rows if r["t_rel"] is not None and a <= r["t_rel"] < b]
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_paper_formation_figures_in_process(flavour):
+    result = fly_offline(PAPER, flavour=flavour)
+    assert result.summary["phase"] == "done"
+    f = result.summary["formation"]
+    assert f["time_to_form"] is not None and f["time_to_form"] <= 7.0
+    assert f["max_error_kept"] <= 0.3  # within 0.3 m and staying there
+    for p in f["phases"]:
+        if p["label"] in STRAIGHT:
+            assert p["rms"] <= 0.1, p
+        elif p["label"] == "turn":
+            assert p["rms"] <= 0.3, p
+    assert f["min_separation"]["distance"] >= 0.5
+    # Fig. 11: in the right turn the left (outer) followers are faster than the leader
+    turn = next(p for p in f["phases"] if p["label"] == "turn")["mean_speed"]
+    outer = [turn["follower1"], turn["follower2"]]  # slots right < 0
+    inner = [turn["follower3"], turn["follower4"]]  # slots right > 0
+    assert min(outer) > turn["leader"] > max(inner)
+    assert turn["follower2"] > turn["follower1"] and turn["follower4"] < turn["follower3"]
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_every_vehicle_is_armed_guided_and_up_when_the_formation_starts(flavour):
+    rec = Recorder()
+    result = fly_offline(short(seconds=5.0), flavour=flavour, on_frame=rec)
+    assert result.summary["phase"] == "done"
+    start = rec.at(0.0)
+    assert all(start["armed"])
+    assert all(mode == GUIDED[flavour] for mode in start["modes"])
+    assert np.all(start["pos"][:, 2] < -2.8)  # 3 m up (NED)
+    # the end action (hold) is confirmed on every vehicle
+    assert all(mode == HOLD[flavour] for mode in rec.rows[-1]["modes"])
+
+
+def test_px4_offboard_comes_after_streamed_setpoints_and_before_arming():
+    rec = Recorder()
+    fly_offline(short(seconds=2.0), flavour="px4", on_frame=rec)
+    first_offboard = next(r["t"] for r in rec.rows if GUIDED["px4"] in r["modes"])
+    first_armed = next(r["t"] for r in rec.rows if any(r["armed"]))
+    # the simulator refuses OFFBOARD without ~1 s of setpoints: that it was
+    # entered at all shows the pre-stream; arming follows it
+    assert first_offboard < first_armed
+
+
+def test_arducopter_mode_overridden_after_boot_is_set_again():
+    rec = Recorder()
+    options = Options(estimate_delay=6.0, mode_override_time=4.0)
+    result = fly_offline(short(seconds=2.0), flavour="ardupilot", options=options, on_frame=rec)
+    assert result.summary["phase"] == "done"
+    leader_modes = [r["modes"][0] for r in rec.rows]
+    first_guided = leader_modes.index(4)
+    assert rec.rows[first_guided]["t"] < 4.0  # asked early ...
+    assert 0 in leader_modes[first_guided:]  # ... overridden back to STABILIZE at 4 s ...
+    assert rec.at(0.0)["modes"][0] == 4  # ... and set to GUIDED again
+
+
+def test_arming_is_retried_until_the_position_estimate_is_ready():
+    rec = Recorder()
+    result = fly_offline(short(seconds=2.0), options=Options(estimate_delay=15.0), on_frame=rec)
+    assert result.summary["phase"] == "done"
+    first_armed = next(r["t"] for r in rec.rows if any(r["armed"]))
+    assert first_armed >= 15.0
+    texts = [t for _, _, t in result.station.manager.fleet.vehicles[1].texts]
+    assert any(t.startswith("PreArm") for t in texts)
+
+
+def test_stale_leader_makes_followers_hold_until_it_is_back():
+    rec = Recorder()
+    gap = (10.0, 13.0)  # formation time, s
+
+    def keep(t, sysid, frame):
+        return not (
+            sysid == 1
+            and rec.rows
+            and rec.rows[-1]["t_rel"] is not None
+            and gap[0] <= rec.rows[-1]["t_rel"] < gap[1]
+        )
+
+    result = fly_offline(short(seconds=30.0), on_frame=rec, keep=keep)
+    assert result.summary["phase"] == "done"
+    # from 0.5 s after the leader went quiet, every follower is told zero velocity
+    for row in rec.between(gap[0] + 0.6, gap[1]):
+        for sp in row["setpoint_vel"][1:]:
+            assert sp is not None and np.allclose(sp, 0.0)
+    # ... and they have stopped by the end of the gap (not chasing the last state)
+    end = rec.at(gap[1] - 0.05)
+    assert np.all(np.linalg.norm(end["vel"][1:, :2], axis=1) < 0.2)
+    # the formation is back within 0.3 m some seconds after the leader returns
+    assert np.all(rec.at(gap[1] + 10.0)["errors"] < 0.3)
+
+
+def test_follower_drop_out_is_reported_held_and_rejoins(caplog):
+    rec = Recorder()
+    gap = (8.0, 11.0)
+
+    def keep(t, sysid, frame):
+        t_rel = rec.rows[-1]["t_rel"] if rec.rows else None
+        return not (sysid == 2 and t_rel is not None and gap[0] <= t_rel < gap[1])
+
+    with caplog.at_level("INFO", logger="gcs.manager"):
+        fly_offline(short(seconds=25.0), on_frame=rec, keep=keep)
+    assert "follower1 (2) is stale" in caplog.text and "follower1 (2) rejoined" in caplog.text
+    for row in rec.between(gap[0] + 0.6, gap[1]):
+        assert np.allclose(row["setpoint_vel"][1], 0.0)  # held while unseen
+        assert not np.allclose(row["setpoint_vel"][2], 0.0)  # the others fly on
+    assert not np.allclose(rec.at(gap[1] + 0.5)["setpoint_vel"][1], 0.0)  # commanded again
+    assert rec.at(gap[1] + 8.0)["errors"][0] < 0.3
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_shutdown_leaves_every_vehicle_holding(flavour):
+    rec = Recorder()
+
+    def stop_when(sim, station):
+        m = station.manager
+        return m.formation_start is not None and sim.t - m.formation_start >= 6.0
+
+    result = fly_offline(
+        short(seconds=40.0), flavour=flavour, on_frame=rec, stop_when=stop_when, after=8.0
+    )
+    assert result.summary["end_reason"] == "shutdown"
+    last = rec.rows[-1]
+    assert all(mode == HOLD[flavour] for mode in last["modes"])
+    assert all(last["armed"])  # still flying, holding
+    assert np.all(np.linalg.norm(last["vel"][:, :2], axis=1) < 0.1)  # not flying the last velocity
+    assert np.all(last["pos"][:, 2] < -2.5)
+
+
+def test_end_action_land_puts_everyone_down_disarmed():
+    rec = Recorder()
+    result = fly_offline(short(seconds=3.0, end_action="land"), on_frame=rec)
+    assert result.summary["phase"] == "done"
+    last = rec.rows[-1]
+    assert not any(last["armed"])
+    assert np.all(last["pos"][:, 2] > -0.01)
+
+
+def test_a_vehicle_that_never_appears_fails_the_flight_by_name():
+    mission = short(seconds=2.0, gcs=replace(PAPER.gcs, connect_timeout=5.0))
+    result = fly_offline(mission, keep=lambda t, sysid, frame: sysid != 5, limit=30.0)
+    assert result.summary["phase"] == "failed"
+    assert "follower4 (sysid 5)" in result.summary["end_reason"]
+
+
+def test_same_mission_flies_the_same_way_twice():
+    a = fly_offline(short(seconds=5.0))
+    b = fly_offline(short(seconds=5.0))
+    assert a.summary == b.summary
+    assert math.isclose(a.sim_time, b.sim_time)
