@@ -1,0 +1,95 @@
+"""The paper's formation flown live over loopback UDP: vehicles and GCS as separate processes.
+
+``python -m mission.fly`` (scripts/fly) starts ``python -m vehicle_sim`` and
+``python -m gcs`` on a free UDP port at a speedup; the figures are read from
+the GCS's summary. Times are flight (simulated) seconds.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = str(ROOT / "mission" / "paper_table3.yaml")
+SPEEDUP = 8
+STRAIGHT = ("uniform", "accelerate forward", "decelerate", "hold")
+
+
+def fly(tmp_path, *args, timeout=120):
+    summary = tmp_path / "summary.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "mission.fly", PAPER, "--speedup", str(SPEEDUP), "--quiet",
+         "--summary", str(summary), *args],
+        cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return json.loads(summary.read_text()), proc
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_paper_formation_over_udp(tmp_path, flavour):
+    summary, _ = fly(tmp_path, "--flavour", flavour, "--tlog", str(tmp_path / "gcs.tlog"))
+    assert summary["phase"] == "done"
+    f = summary["formation"]
+    # every follower within 0.3 m of its slot and staying there by 7 s (paper: about 7 s)
+    assert f["time_to_form"] <= 7.0
+    assert f["max_error_kept"] <= 0.3
+    for p in f["phases"]:
+        if p["label"] in STRAIGHT:
+            assert p["rms"] <= 0.1, p
+        elif p["label"] == "turn":
+            assert p["rms"] <= 0.3, p
+    assert f["min_separation"]["distance"] >= 0.5
+    turn = next(p for p in f["phases"] if p["label"] == "turn")["mean_speed"]
+    assert min(turn["follower1"], turn["follower2"]) > turn["leader"]  # outer: faster
+    assert max(turn["follower3"], turn["follower4"]) < turn["leader"]  # inner: slower
+    link = next(iter(summary["links"].values()))
+    assert link["dropped"] == 0 and link["packets"] > 10_000
+    assert (tmp_path / "gcs.tlog").stat().st_size > 100_000
+
+
+def children(pid):
+    path = Path(f"/proc/{pid}/task/{pid}/children")
+    return [int(x) for x in path.read_text().split()] if path.exists() else []
+
+
+def alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f"/proc/{pid}/stat")
+    return stat.exists() and stat.read_text().split()[2] != "Z"
+
+
+def wait_for(predicate, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return predicate()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
+def test_fly_tears_down_both_processes(sig):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mission.fly", PAPER, "--speedup", "4", "--quiet"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    assert wait_for(lambda: len(children(proc.pid)) == 2, 20)
+    kids = children(proc.pid)
+    time.sleep(4.0)  # into the formation phase (about 12 s of flight at 4x)
+    proc.send_signal(sig)
+    proc.wait(timeout=30)
+    if sig != signal.SIGKILL:
+        out = proc.stdout.read()
+        assert "phase end: shutdown: every vehicle holds" in out  # the GCS stopped first
+        assert proc.returncode in (0, 1)
+    assert wait_for(lambda: not any(alive(k) for k in kids), 15), "orphan processes left"
