@@ -71,7 +71,7 @@ def fly(
     gcs_args: list[str] | None = None,
     logs: Path | None = None,
 ) -> int:
-    """Run vehicles and GCS until the GCS ends (or SIGINT/SIGTERM); returns the GCS's exit status."""
+    """Run vehicles and GCS until the GCS ends (or SIGINT/SIGTERM); returns the GCS's status."""
     port = free_udp_port()
     sim_args = ["-m", "vehicle_sim", "--mission", mission, "--speedup", str(speedup),
                 "--connect", f"udpout:127.0.0.1:{port}"]  # fmt: skip
