@@ -47,6 +47,9 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--tlog", metavar="PATH", help="record everything received and sent to a .tlog")
     p.add_argument(
+        "--csv", metavar="PATH", help="write telemetry.csv: a row per vehicle per control cycle"
+    )
+    p.add_argument(
         "--duration", type=float, metavar="S", help="formation phase length in flight seconds"
     )
     p.add_argument(
@@ -57,6 +60,7 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--summary", metavar="PATH", help="also write the end-of-flight summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no live status block (log lines only)")
+    p.add_argument("--progress", action="store_true", help="a one-line progress report instead")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p
 
@@ -103,9 +107,11 @@ async def _run(mission, args) -> dict:
         mission,
         links=args.listen,
         tlog=args.tlog,
+        csv_path=args.csv,
         speedup=args.speedup,
         stop=stop,
         status=None if args.quiet else sys.stdout,
+        progress=args.progress,
     )
 
 

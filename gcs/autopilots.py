@@ -176,6 +176,25 @@ def velocity_setpoint(
     )
 
 
+def trajectory_setpoint(
+    target: int, time_boot_ms: int, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray
+) -> Message:
+    """SET_POSITION_TARGET_LOCAL_NED with position (local NED, m), velocity and acceleration
+    feedforward; yaw bits ignored (ArduCopter faces the direction of travel)."""
+    return mavlink.MAVLink_set_position_target_local_ned_message(
+        time_boot_ms,
+        target,
+        mavlink.MAV_COMP_ID_AUTOPILOT1,
+        mavlink.MAV_FRAME_LOCAL_NED,
+        IGNORE_YAW | IGNORE_YAW_RATE,
+        *(float(x) for x in pos),
+        *(float(x) for x in vel),
+        *(float(x) for x in acc),
+        0.0,
+        0.0,
+    )
+
+
 def position_setpoint(target: int, time_boot_ms: int, pos: np.ndarray) -> Message:
     """SET_POSITION_TARGET_LOCAL_NED with a position (the vehicle's local NED, m), yaw held."""
     mask = IGNORE_VEL | IGNORE_ACC | IGNORE_YAW

@@ -179,6 +179,27 @@ def _result_name(result: int) -> str:
     return entry.name if entry is not None else f"result {result}"
 
 
+@dataclass(frozen=True)
+class Cycle:
+    """One control cycle for the record: common frame NED, SI; rows in mission order.
+
+    ``pos`` and ``vel`` are brought to ``now`` (GCS time); ``command`` is the
+    velocity commanded (a scripted leader's from its profile, NaN for an
+    external one); ``slot`` and ``error`` are NaN for the leader.
+    """
+
+    t: float  # s since the formation phase started
+    now: float
+    segment: int
+    label: str
+    sysids: tuple[int, ...]
+    pos: np.ndarray
+    vel: np.ndarray
+    command: np.ndarray
+    slot: np.ndarray
+    error: np.ndarray
+
+
 @dataclass
 class _Task:
     """One vehicle's preparation state."""
@@ -220,7 +241,12 @@ class Manager:
         self._next_setpoint = 0.0
         self._last_cycle = -math.inf
         self._leader_stale = False
+        self._leader_cmd = np.full(3, math.nan)  # last velocity sent to a scripted leader
+        self._leader_start: np.ndarray | None = None  # its local position at formation start
         self._follower_out: dict[int, Message] = {}
+        #: The last control cycle, for the record, and how many there have been.
+        self.cycle: Cycle | None = None
+        self.cycles = 0
         self._end_next_try = -math.inf
         rate = self.gcs.telemetry_rate
         self.streams = {
@@ -329,26 +355,38 @@ class Manager:
         errors = np.where(cmd.valid, np.linalg.norm(cmd.slot_pos - pos, axis=1), math.nan)
         self.last_errors = errors
         self._last_cycle = now
+        self._record_cycle(now, cmd, errors)
+        return out
+
+    def _record_cycle(self, now: float, cmd: formation.Command, errors: np.ndarray) -> None:
         t_rel = now - self.formation_start
         if self.profile is not None:
             c = self.profile.at(t_rel)
             segment, label = c.index, c.label
         else:
             segment, label = 0, "external"
-        positions = np.array(
-            [
-                _now_position(s, now) if s.common_pos is not None else np.full(3, math.nan)
-                for s in self.fleet.vehicles.values()
-            ]
-        )
-        speeds = np.array(
-            [
-                math.hypot(s.local_vel[0], s.local_vel[1]) if s.local_vel is not None else math.nan
-                for s in self.fleet.vehicles.values()
-            ]
-        )
-        self.metrics.add(t_rel, segment, label, errors, positions, speeds)
-        return out
+        states = list(self.fleet.vehicles.values())
+        n = len(states)
+        pos = np.full((n, 3), math.nan)
+        vel = np.full((n, 3), math.nan)
+        for k, s in enumerate(states):
+            if s.common_pos is not None:
+                pos[k] = _now_position(s, now)
+                vel[k] = s.local_vel
+        command = np.full((n, 3), math.nan)
+        slot = np.full((n, 3), math.nan)
+        error = np.full(n, math.nan)
+        row = {s.sysid: k for k, s in enumerate(states)}
+        command[row[self.fleet.leader.sysid]] = self._leader_cmd
+        for i, f in enumerate(self.followers):
+            k = row[f.sysid]
+            command[k] = cmd.vel[i] if cmd.valid[i] else 0.0
+            slot[k] = cmd.slot_pos[i]
+            error[k] = errors[i]
+        self.cycle = Cycle(t_rel, now, segment, label, tuple(row), pos, vel, command, slot, error)
+        self.cycles += 1
+        speeds = np.hypot(vel[:, 0], vel[:, 1])
+        self.metrics.add(t_rel, segment, label, errors, pos, speeds)
 
     # ---- the supervisor ----------------------------------------------------------------
     def tick(self, now: float) -> list[Outgoing]:
@@ -425,6 +463,11 @@ class Manager:
         if ready:
             self.formation_start = now
             self.law_state = formation.LawState()
+            leader = self.fleet.leader
+            if self.profile is not None:
+                task = self.tasks[leader.sysid]
+                self._leader_start = leader.local_pos.copy()
+                self._leader_start[2] = task.ground_z - leader.vehicle.takeoff_altitude
             self._set_phase(Phase.FORMATION, now, f"{self.mission.flight_duration:g} s")
             out += self._formation(now, True)
         return out
@@ -531,15 +574,15 @@ class Manager:
         if not setpoint_due:
             return out
         ms = self._ms(now)
-        if self.profile is not None:
+        if self.profile is not None and self._leader_start is not None:
+            # the scripted leader flies the profile's path from where the formation started
             c = self.profile.at(t_rel)
-            vel = np.zeros(3)
-            vel[:2] = c.vel
-            vel[2] = self._hold_altitude(leader)
-            acc = np.array([c.acc[0], c.acc[1], 0.0]) if self.params.accel_feedforward else None
-            out.append(
-                (leader.sysid, ap.velocity_setpoint(leader.sysid, ms, vel, acc, hold_yaw=False))
-            )
+            pos = self._leader_start.copy()
+            pos[:2] += self.profile.path(t_rel)
+            vel = np.array([c.vel[0], c.vel[1], 0.0])
+            acc = np.array([c.acc[0], c.acc[1], 0.0])
+            out.append((leader.sysid, ap.trajectory_setpoint(leader.sysid, ms, pos, vel, acc)))
+            self._leader_cmd = vel
         if not leader.fresh(now, self.gcs.stale_timeout):
             if not self._leader_stale:
                 log.warning("leader is stale: followers hold")

@@ -1,13 +1,20 @@
-"""Recording: every packet the GCS receives and sends, as a standard .tlog.
+"""Recording: every packet the GCS receives and sends, and the formation's figures.
 
-Each record is the time as 8 bytes of big-endian microseconds since the Unix
-epoch, then the raw MAVLink frame unchanged; pymavlink's ``mavutil``,
-``mavlogdump.py`` and MAVExplorer read it. The file is flushed at least once a
-second of GCS time and on close, so a crash loses at most the last second.
+``Recorder`` writes a standard .tlog: each record is the time as 8 bytes of
+big-endian microseconds since the Unix epoch, then the raw MAVLink frame
+unchanged; pymavlink's ``mavutil``, ``mavlogdump.py`` and MAVExplorer read
+it. It is flushed at least once a second of GCS time and on close, so a crash
+loses at most the last second.
+
+``CycleCsv`` writes one row per vehicle per control cycle (telemetry.csv):
+time, position and velocity in the common frame, commanded velocity, slot
+and slot error.
 """
 
 from __future__ import annotations
 
+import csv
+import math
 import struct
 from pathlib import Path
 from typing import BinaryIO
@@ -46,3 +53,41 @@ class Recorder:
             self._file.flush()
             self._file.close()
             self._file = None
+
+
+CSV_COLUMNS = (
+    "t", "gcs_time", "sysid", "name", "role", "segment", "label",
+    "north", "east", "down", "v_north", "v_east", "v_down",
+    "cmd_north", "cmd_east", "cmd_down", "slot_north", "slot_east", "slot_down", "error",
+)  # fmt: skip
+
+
+class CycleCsv:
+    """telemetry.csv: a row per vehicle per control cycle (gcs.manager.Cycle); m, m/s, s."""
+
+    def __init__(self, path: str | Path, names: dict[int, tuple[str, str]]) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._names = names  # sysid -> (name, role)
+        self._file = open(self.path, "w", newline="")  # noqa: SIM115 (closed in close())
+        self._csv = csv.writer(self._file)
+        self._csv.writerow(CSV_COLUMNS)
+        self.rows = 0
+
+    def write(self, cycle) -> None:
+        for k, sysid in enumerate(cycle.sysids):
+            name, role = self._names[sysid]
+            values = (
+                *cycle.pos[k], *cycle.vel[k], *cycle.command[k], *cycle.slot[k], cycle.error[k]
+            )  # fmt: skip
+            self._csv.writerow(
+                (
+                    f"{cycle.t:.3f}", f"{cycle.now:.3f}", sysid, name, role, cycle.segment,
+                    cycle.label, *("" if math.isnan(x) else f"{x:.4f}" for x in values),
+                )
+            )  # fmt: skip
+            self.rows += 1
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()

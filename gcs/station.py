@@ -22,7 +22,7 @@ from typing import TextIO
 from gcs.clock import WallClock
 from gcs.link import Link, make_link
 from gcs.manager import Manager, Outgoing, Phase
-from gcs.recorder import Recorder
+from gcs.recorder import CycleCsv, Recorder
 from mission.model import Mission
 from mission.wire import FrameEncoder, Message, mavlink
 
@@ -37,11 +37,18 @@ SHUTDOWN_GRACE = 3.0
 class GroundStation:
     """The GCS core: manager, encoder and recorder, with no I/O of its own."""
 
-    def __init__(self, mission: Mission, recorder: Recorder | None = None) -> None:
+    def __init__(
+        self,
+        mission: Mission,
+        recorder: Recorder | None = None,
+        csv_path: str | Path | None = None,
+    ) -> None:
         self.mission = mission
         self.manager = Manager(mission)
         self.encoder = FrameEncoder(mission.gcs.sysid, mavlink.MAV_COMP_ID_MISSIONPLANNER)
         self.recorder = recorder
+        names = {v.sysid: (v.name, v.role) for v in mission.vehicles}
+        self.csv = CycleCsv(csv_path, names) if csv_path is not None else None
 
     @property
     def done(self) -> bool:
@@ -51,7 +58,11 @@ class GroundStation:
         """A frame heard at GCS time ``now``; returns (sysid, frame) to send."""
         if self.recorder is not None:
             self.recorder.write(frame, now)
-        return self._encode(self.manager.on_message(msg, now), now)
+        cycles = self.manager.cycles
+        out = self._encode(self.manager.on_message(msg, now), now)
+        if self.csv is not None and self.manager.cycles > cycles:
+            self.csv.write(self.manager.cycle)
+        return out
 
     def tick(self, now: float) -> list[tuple[int, bytes]]:
         return self._encode(self.manager.tick(now), now)
@@ -71,6 +82,8 @@ class GroundStation:
     def close(self) -> None:
         if self.recorder is not None:
             self.recorder.close()
+        if self.csv is not None:
+            self.csv.close()
 
 
 async def run_live(
@@ -78,19 +91,23 @@ async def run_live(
     *,
     links: Sequence[str] | None = None,
     tlog: str | Path | None = None,
+    csv_path: str | Path | None = None,
     speedup: float = 1.0,
     stop: asyncio.Event | None = None,
     status: TextIO | None = sys.stdout,
+    progress: bool = False,
 ) -> dict:
     """Fly ``mission`` over real links until it is done or ``stop`` is set; returns the summary.
 
     ``links`` replaces every link of the mission (its ``gcs.links`` and the
-    vehicles' own connections).
+    vehicles' own connections). ``status`` gets the status block about once a
+    second, or with ``progress`` a single progress line (phase, flight time,
+    segment, worst slot error).
     """
     stop = stop or asyncio.Event()
     clock = WallClock(speedup)
     recorder = Recorder(tlog, clock.epoch) if tlog is not None else None
-    core = GroundStation(mission, recorder)
+    core = GroundStation(mission, recorder, csv_path)
     routes: dict[int, Link] = {}
     opened: list[Link] = []
 
@@ -118,7 +135,8 @@ async def run_live(
             send(core.tick(clock.now()))
             if status is not None and loop.time() >= next_status:
                 next_status = loop.time() + 1.0
-                print("\n".join(core.manager.status(clock.now())), file=status, flush=True)
+                lines = core.manager.status(clock.now())
+                print(lines[0] if progress else "\n".join(lines), file=status, flush=True)
             await asyncio.sleep(clock.wall_delay(period))
         if not core.done:
             send(core.shutdown(clock.now()))

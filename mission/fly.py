@@ -43,12 +43,17 @@ def _die_with_parent() -> None:
         pass
 
 
-def start(args: list[str], log: Path | None = None) -> subprocess.Popen:
+def start(
+    args: list[str], log: Path | None = None, *, keep_stdout: bool = False
+) -> subprocess.Popen:
+    """``python ARGS`` as a child; its output to ``log`` (only stderr with ``keep_stdout``)."""
     out = open(log, "w") if log is not None else None  # noqa: SIM115 (owned by the child)
     return subprocess.Popen(
-        [sys.executable, *args], stdout=out, stderr=subprocess.STDOUT if out else None,
+        [sys.executable, *args],
+        stdout=None if keep_stdout else out,
+        stderr=out if keep_stdout else (subprocess.STDOUT if out else None),
         preexec_fn=_die_with_parent,
-    )  # fmt: skip
+    )
 
 
 def stop(proc: subprocess.Popen, grace: float = STOP_GRACE) -> int:
@@ -71,7 +76,11 @@ def fly(
     gcs_args: list[str] | None = None,
     logs: Path | None = None,
 ) -> int:
-    """Run vehicles and GCS until the GCS ends (or SIGINT/SIGTERM); returns the GCS's status."""
+    """Run vehicles and GCS until the GCS ends (or SIGINT/SIGTERM); returns the GCS's status.
+
+    With ``logs`` the vehicles' output and the GCS's log lines go to
+    ``vehicles.log`` and ``gcs.log`` there; the GCS's status stays on stdout.
+    """
     port = free_udp_port()
     sim_args = ["-m", "vehicle_sim", "--mission", mission, "--speedup", str(speedup),
                 "--connect", f"udpout:127.0.0.1:{port}"]  # fmt: skip
@@ -88,7 +97,7 @@ def fly(
         stopping = True
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    ground = start(gcs, logs / "gcs.log" if logs else None)
+    ground = start(gcs, logs / "gcs.log" if logs else None, keep_stdout=logs is not None)
     vehicles = start(sim_args, logs / "vehicles.log" if logs else None)
     try:
         while ground.poll() is None and not stopping:

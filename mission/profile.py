@@ -24,6 +24,7 @@ import numpy as np
 from mission.model import Leader, Segment
 
 _MOVING = 0.1  # m/s: below this the course is not taken from the velocity
+_PATH_STEP = 0.005  # s, resolution of the integrated path
 
 
 class ProfileError(ValueError):
@@ -93,6 +94,11 @@ class LeaderProfile:
             t += seg.duration
         self.duration = t
         self.final_velocity = v
+        # the path: velocity integrated (trapezoid) on a fine grid, interpolated in path()
+        self._grid = np.arange(0.0, t + _PATH_STEP, _PATH_STEP)
+        vel = np.array([self.at(x).vel for x in self._grid])
+        self._path = np.zeros((len(self._grid), 2))
+        self._path[1:] = np.cumsum(0.5 * (vel[1:] + vel[:-1]) * _PATH_STEP, axis=0)
 
     @staticmethod
     def _rate(piece: _Piece, tau: float) -> float:
@@ -148,6 +154,11 @@ class LeaderProfile:
         v = self._velocity(piece, tau)
         label = piece.segment.label or piece.segment.kind
         return LeaderCommand(v, self._acceleration(piece, tau, v), label, index)
+
+    def path(self, t: float) -> np.ndarray:
+        """Displacement (north, east) m from the start of the profile at ``t`` s."""
+        t = min(max(t, 0.0), float(self._grid[-1]))
+        return np.array([np.interp(t, self._grid, self._path[:, k]) for k in (0, 1)])
 
     def max_speed(self) -> tuple[float, int]:
         """Highest commanded speed, m/s, and the segment reaching it (peaks are at segment ends)."""

@@ -4,14 +4,20 @@ The same physics, autopilot, endpoint, law and manager code as a live flight:
 the simulated vehicles and the ground station still exchange encoded MAVLink
 frames, through an in-process transport, on one simulated clock. Usage::
 
-    python -m mission.run MISSION --offline [--out DIR]
+    python -m mission.run MISSION --offline [--out DIR] [--flavour F]
+
+With ``--out`` it writes the same run folder as ``scripts/demo`` (gcs.tlog,
+telemetry.csv, metrics.json, the plots, report.md; mission/report.py).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import time
 from dataclasses import dataclass
+from pathlib import Path
 
 from gcs.clock import ManualClock
 from gcs.recorder import Recorder
@@ -37,7 +43,8 @@ def fly_offline(
     mission: Mission,
     *,
     flavour: str | None = None,
-    tlog: str | None = None,
+    tlog: str | Path | None = None,
+    csv: str | Path | None = None,
     limit: float | None = None,
     options: Options | None = None,
     on_frame=None,
@@ -62,7 +69,7 @@ def fly_offline(
         options=options,
         epoch=OFFLINE_EPOCH,
     )
-    station = GroundStation(mission, Recorder(tlog, clock.epoch) if tlog else None)
+    station = GroundStation(mission, Recorder(tlog, clock.epoch) if tlog else None, csv)
     decoder = FrameDecoder()
     index = {spec.sysid: i for i, spec in enumerate(sim.specs)}
     limit = limit if limit is not None else mission.flight_duration + 300.0
@@ -111,12 +118,42 @@ def fly_offline(
     return OfflineResult(summary, sim, station, sim.t)
 
 
+ROOT = Path(__file__).resolve().parent.parent
+SINGLE_VEHICLE = ROOT / "mission" / "single_vehicle.yaml"
+
+
+def complete_run_folder(run_dir: Path, summary: dict, mission: Mission, command: str) -> dict:
+    """Add the single-vehicle flight (Fig. 7, flown offline), metrics.json, plots, report.md."""
+    from mission.loader import load_mission
+    from mission.report import write_report
+
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    single = load_mission(SINGLE_VEHICLE)
+    single_dir = run_dir / "single_vehicle"
+    single_dir.mkdir(parents=True, exist_ok=True)
+    fly_offline(single, tlog=single_dir / "gcs.tlog", csv=single_dir / "telemetry.csv")
+    return write_report(run_dir, summary, mission, command=command, single=(single_dir, single))
+
+
+def print_table(metrics: dict, out=sys.stdout) -> None:
+    """The "paper vs. this run" table, as text."""
+    from mission.report import paper_table
+
+    rows = [("figure", "paper", "this run"), *paper_table(metrics)]
+    widths = [max(len(r[k]) for r in rows) for k in range(3)]
+    for i, row in enumerate(rows):
+        print("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)), file=out)
+        if i == 0:
+            print("  ".join("-" * w for w in widths), file=out)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m mission.run", description=__doc__.split("\n\n")[0])
     p.add_argument("mission")
     p.add_argument("--offline", action="store_true", required=True, help="fly in one process")
     p.add_argument("--flavour", choices=["ardupilot", "px4"], default=None)
-    p.add_argument("--tlog", default=None)
+    p.add_argument("--out", metavar="DIR", help="write a run folder (report, plots, tlog, csv)")
+    p.add_argument("--tlog", default=None, help="tlog path (without --out)")
     args = p.parse_args(argv)
     from gcs.station import format_summary
     from mission.loader import MissionError, load_mission
@@ -126,8 +163,25 @@ def main(argv: list[str] | None = None) -> int:
     except MissionError as err:
         print(err, file=sys.stderr)
         return 2
-    result = fly_offline(mission, flavour=args.flavour, tlog=args.tlog)
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    tlog = out / "gcs.tlog" if out else args.tlog
+    started = time.perf_counter()
+    result = fly_offline(
+        mission, flavour=args.flavour, tlog=tlog, csv=out / "telemetry.csv" if out else None
+    )
+    wall = time.perf_counter() - started
     print(format_summary(result.summary))
+    print(
+        f"{result.sim_time:.1f} s of flight in {wall:.1f} s: "
+        f"{result.sim_time / wall:.0f}x real time"
+    )
+    if out is not None:
+        command = "python -m mission.run " + " ".join(argv if argv is not None else sys.argv[1:])
+        metrics = complete_run_folder(out, result.summary, mission, command)
+        print_table(metrics)
+        print(f"report: {out / 'report.md'}")
     return 0 if result.summary["phase"] == "done" else 1
 
 

@@ -11,10 +11,11 @@ vehicles:
 
 leader:
   heading: 0
-  segments:      # 40 s
-    - {type: constant,   duration: 8, velocity: [1.0, 0], label: straight}
-    - {type: turn,       duration: 10, rate: 9}            # 90 deg right: now east
+  segments:      # 42 s; starts from hover, so it accelerates into the path
+    - {type: accelerate, duration: 2, forward: 0.5, label: straight}   # 0 -> 1 m/s
+    - {type: constant,   duration: 7, label: straight}
+    - {type: turn,       duration: 11, rate: 9, ramp: 1}               # 90 deg right: now east
     - {type: constant,   duration: 6, label: straight}
-    - {type: turn,       duration: 10, rate: -9}           # 90 deg left: north again
-    - {type: constant,   duration: 4, label: straight}
-    - {type: accelerate, duration: 2, forward: -0.5}       # -> 0
+    - {type: turn,       duration: 11, rate: -9, ramp: 1}              # 90 deg left: north again
+    - {type: constant,   duration: 3, label: straight}
+    - {type: accelerate, duration: 2, forward: -0.5, label: straight}  # -> 0
