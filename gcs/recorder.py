@@ -15,44 +15,75 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 import struct
 from pathlib import Path
-from typing import BinaryIO
 
-FLUSH_EVERY = 1.0  # s of GCS time
+FLUSH_EVERY = 1.0  # s of GCS time (the live station also flushes every wall second)
+_BUFFER_LIMIT = 64 * 1024  # bytes kept before a write
 
 
 class Recorder:
-    """Appends (time, frame) records to a tlog; ``now`` is GCS time, ``epoch`` its Unix start."""
+    """Appends (time, frame) records to a tlog; ``now`` is GCS time, ``epoch`` its Unix start.
 
-    def __init__(self, path: str | Path, epoch: float) -> None:
+    Records are buffered and written whole (one ``os.write`` of complete
+    records), so a process killed at any moment leaves a file that ends on a
+    record boundary, at most a second (or 64 KiB) behind. With ``max_bytes``
+    the log is rotated: ``name.tlog``, then ``name.1.tlog``, ``name.2.tlog``...
+    """
+
+    def __init__(self, path: str | Path, epoch: float, max_bytes: int | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.epoch = epoch
+        self.max_bytes = max_bytes
         self.records = 0
-        self._file: BinaryIO | None = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        self.files = [self.path]
+        self._buffer = bytearray()
+        self._written = 0
+        self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         self._flushed_at = 0.0
 
     def write(self, frame: bytes, now: float) -> None:
-        if self._file is None:
+        if self._fd is None:
             return
         usec = round((self.epoch + now) * 1e6)
-        self._file.write(struct.pack(">Q", usec) + frame)
+        self._buffer += struct.pack(">Q", usec)
+        self._buffer += frame
         self.records += 1
-        if now - self._flushed_at >= FLUSH_EVERY:
+        if now - self._flushed_at >= FLUSH_EVERY or len(self._buffer) >= _BUFFER_LIMIT:
             self.flush(now)
 
     def flush(self, now: float | None = None) -> None:
-        if self._file is not None:
-            self._file.flush()
-            if now is not None:
-                self._flushed_at = now
+        """Write the buffered records (whole) to the file."""
+        if self._fd is None:
+            return
+        if now is not None:
+            self._flushed_at = now
+        if not self._buffer:
+            return
+        if (
+            self.max_bytes is not None
+            and self._written
+            and self._written + len(self._buffer) > self.max_bytes
+        ):
+            self._rotate()
+        os.write(self._fd, self._buffer)
+        self._written += len(self._buffer)
+        self._buffer.clear()
+
+    def _rotate(self) -> None:
+        os.close(self._fd)
+        path = self.path.with_name(f"{self.path.stem}.{len(self.files)}{self.path.suffix}")
+        self.files.append(path)
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._written = 0
 
     def close(self) -> None:
-        if self._file is not None:
-            self._file.flush()
-            self._file.close()
-            self._file = None
+        if self._fd is not None:
+            self.flush()
+            os.close(self._fd)
+            self._fd = None
 
 
 CSV_COLUMNS = (

@@ -42,11 +42,14 @@ class GroundStation:
         mission: Mission,
         recorder: Recorder | None = None,
         csv_path: str | Path | None = None,
+        *,
+        record_received: bool = True,
     ) -> None:
         self.mission = mission
         self.manager = Manager(mission)
         self.encoder = FrameEncoder(mission.gcs.sysid, mavlink.MAV_COMP_ID_MISSIONPLANNER)
         self.recorder = recorder
+        self.record_received = record_received
         names = {v.sysid: (v.name, v.role) for v in mission.vehicles}
         self.csv = CycleCsv(csv_path, names) if csv_path is not None else None
 
@@ -56,7 +59,7 @@ class GroundStation:
 
     def receive(self, msg: Message, frame: bytes, now: float) -> list[tuple[int, bytes]]:
         """A frame heard at GCS time ``now``; returns (sysid, frame) to send."""
-        if self.recorder is not None:
+        if self.recorder is not None and self.record_received:
             self.recorder.write(frame, now)
         cycles = self.manager.cycles
         out = self._encode(self.manager.on_message(msg, now), now)
@@ -133,10 +136,13 @@ async def run_live(
         loop = asyncio.get_running_loop()
         while not core.done and not stop.is_set():
             send(core.tick(clock.now()))
-            if status is not None and loop.time() >= next_status:
+            if loop.time() >= next_status:  # once a wall second
                 next_status = loop.time() + 1.0
-                lines = core.manager.status(clock.now())
-                print(lines[0] if progress else "\n".join(lines), file=status, flush=True)
+                if recorder is not None:
+                    recorder.flush()
+                if status is not None:
+                    lines = core.manager.status(clock.now())
+                    print(lines[0] if progress else "\n".join(lines), file=status, flush=True)
             await asyncio.sleep(clock.wall_delay(period))
         if not core.done:
             send(core.shutdown(clock.now()))
