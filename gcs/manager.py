@@ -162,6 +162,15 @@ class Commands:
         self.results.pop((sysid, label), None)
 
 
+def _airborne(s: VehicleState) -> bool:
+    """Armed and flying: EXTENDED_SYS_STATE says so, or (without it) 1 m above its origin."""
+    if not s.armed:
+        return False
+    if s.landed_state != mavlink.MAV_LANDED_STATE_UNDEFINED:
+        return s.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
+    return s.local_pos is not None and float(s.local_pos[2]) < -1.0
+
+
 def _now_position(s: VehicleState, now: float) -> np.ndarray:
     """A vehicle's common-frame position brought forward to ``now`` from its last sample.
 
@@ -251,7 +260,7 @@ class Manager:
         rate = self.gcs.telemetry_rate
         self.streams = {
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: rate,
-            mavlink.MAVLINK_MSG_ID_ATTITUDE: min(rate, 10.0),
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: min(rate, 4.0),  # yaw: the course before moving
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
             mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 2.0,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
@@ -473,10 +482,11 @@ class Manager:
         return out
 
     def _watch(self, s: VehicleState, task: _Task, now: float) -> None:
+        """An external leader: ask for its telemetry; ready once it is seen flying."""
         if task.step == Step.WAIT:
             self._request_streams(s)
             self._set_step(s, task, Step.STREAMS, now)
-        elif task.step == Step.STREAMS and s.fresh(now, self.gcs.stale_timeout):
+        elif task.step == Step.STREAMS and s.fresh(now, self.gcs.stale_timeout) and _airborne(s):
             self._set_step(s, task, Step.READY, now)
 
     def _sequence(self, s: VehicleState, task: _Task, now: float) -> None:

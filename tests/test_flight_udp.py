@@ -15,6 +15,9 @@ from pathlib import Path
 
 import pytest
 
+from mission.loader import load_mission
+from mission.run import fly_offline
+
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = str(ROOT / "mission" / "paper_table3.yaml")
 SPEEDUP = 8
@@ -52,6 +55,27 @@ def test_paper_formation_over_udp(tmp_path, flavour):
     link = next(iter(summary["links"].values()))
     assert link["dropped"] == 0 and link["packets"] > 10_000
     assert (tmp_path / "gcs.tlog").stat().st_size > 100_000
+    # The offline runner flies the same code in one process. Over UDP each message
+    # lands up to a 10 ms simulation frame or two later or earlier relative to the
+    # others (scheduling jitter x speedup, more on a loaded machine), which moves
+    # the figures by this much: every phase's RMS within 0.03 m, its peak within
+    # 0.1 m, the minimum separation within 0.1 m; time to form within 1 s, because
+    # it is counted from the instant the GCS sees the last vehicle at altitude,
+    # and the climb's last centimetres are slow.
+    offline = fly_offline(load_mission(PAPER), flavour=flavour).summary["formation"]
+    assert f["time_to_form"] == pytest.approx(offline["time_to_form"], abs=1.0)
+    theirs = {p["segment"]: p for p in offline["phases"]}
+    assert len(theirs) - len(f["phases"]) in (-1, 0, 1)  # the instant the profile ends
+    for a in f["phases"]:
+        b = theirs.get(a["segment"])
+        if b is None or a["label"] == "end":
+            continue
+        assert a["label"] == b["label"]
+        if a["rms"] is not None and b["rms"] is not None:
+            assert a["rms"] == pytest.approx(b["rms"], abs=0.03), a["label"]
+            assert a["peak"] == pytest.approx(b["peak"], abs=0.1), a["label"]
+    sep = f["min_separation"]["distance"]
+    assert sep == pytest.approx(offline["min_separation"]["distance"], abs=0.1)
 
 
 def children(pid):
