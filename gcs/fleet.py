@@ -32,6 +32,11 @@ from mission.wire import Message, mavlink
 #: Telemetry beyond these is rejected as absurd.
 MAX_POSITION = 1.0e5  # m from the vehicle's origin
 MAX_SPEED = 100.0  # m/s
+MAX_ANGLE = 2.0 * math.pi  # rad, |roll|, |pitch|, |yaw| of ATTITUDE (MAVLink: -pi..pi)
+#: A LOCAL_POSITION_NED whose time_boot_ms is this much older than the newest
+#: one means the vehicle rebooted; a smaller step back is a reordered or
+#: duplicated sample and is ignored (counted in ``out_of_order``), s.
+REBOOT_JUMP = 5.0
 
 FLAVOUR_OF_AUTOPILOT = {
     mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot",
@@ -63,7 +68,13 @@ class VehicleState:
     acks: dict[int, tuple[int, float]] = field(default_factory=dict)
     texts: deque[tuple[float, int, str]] = field(default_factory=lambda: deque(maxlen=20))
     rejected: int = 0
+    #: HEARTBEATs that contradict what the vehicle said it is (rejected, counted here too).
+    suspect_heartbeats: int = 0
+    #: (MAV_TYPE, MAV_AUTOPILOT) from its first genuine HEARTBEAT.
+    identity: tuple[int, int] | None = None
     position_updates: int = 0
+    #: LOCAL_POSITION_NED samples ignored as duplicates or older than the newest.
+    out_of_order: int = 0
 
     @property
     def sysid(self) -> int:
@@ -143,6 +154,15 @@ class Fleet:
     def _heartbeat(self, s: VehicleState, msg: Message, now: float) -> bool:
         if msg.type in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER):
             return True  # another GCS or a companion computer speaking for the system
+        # An autopilot never says it is no autopilot, and does not change what it is:
+        # such heartbeats claiming the vehicle's (sysid, component 1) are spoofed.
+        identity = (msg.type, msg.autopilot)
+        if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID or (
+            s.identity is not None and identity != s.identity
+        ):
+            s.suspect_heartbeats += 1
+            return False
+        s.identity = identity
         s.flavour = FLAVOUR_OF_AUTOPILOT.get(msg.autopilot, "other")
         s.heartbeat_at = now
         s.base_mode = msg.base_mode
@@ -158,9 +178,10 @@ class Fleet:
         if np.abs(pos).max() > MAX_POSITION or np.linalg.norm(vel) > MAX_SPEED:
             return False
         boot = msg.time_boot_ms / 1000.0
-        if s.boot_time is not None and boot < s.boot_time - 5.0:
+        if s.boot_time is not None and boot < s.boot_time - REBOOT_JUMP:
             s.boot_time = None  # the vehicle rebooted
         if s.boot_time is not None and boot <= s.boot_time:
+            s.out_of_order += 1
             return True  # a duplicate or reordered sample: keep the newer one
         s.local_pos, s.local_vel, s.boot_time = pos, vel, boot
         s.position_at = now
@@ -168,7 +189,8 @@ class Fleet:
         return True
 
     def _attitude(self, s: VehicleState, msg: Message, now: float) -> bool:
-        if not math.isfinite(msg.yaw):
+        angles = (msg.roll, msg.pitch, msg.yaw)
+        if not all(math.isfinite(a) and abs(a) <= MAX_ANGLE for a in angles):
             return False
         s.yaw = msg.yaw
         return True
@@ -183,7 +205,11 @@ class Fleet:
     def _home(self, s: VehicleState, msg: Message, now: float) -> bool:
         home = Geodetic.from_mavlink(msg.latitude, msg.longitude, msg.altitude)
         local = np.array([msg.x, msg.y, msg.z])
-        if not _plausible(home) or not np.all(np.isfinite(local)):
+        if (
+            not _plausible(home)
+            or not np.all(np.isfinite(local))
+            or np.abs(local).max() > MAX_POSITION
+        ):
             return False
         s.home = home
         if s.origin is None:
@@ -196,10 +222,15 @@ class Fleet:
         s.origin = point
         if self.reference is None and s.vehicle.is_leader:
             # no mission reference: the common frame is anchored at the leader's origin
-            self.reference = point
+            # (which, with an origin override, sits at that offset in the common frame)
+            if s.vehicle.origin is None:
+                self.reference = point
+            else:
+                lat, lon, alt = geo.geodetic_of(point, -np.array(s.vehicle.origin, dtype=float))
+                self.reference = Geodetic(float(lat), float(lon), float(alt))
             for other in self.vehicles.values():
                 if other.origin is not None and other.vehicle.origin is None:
-                    other.origin_offset = geo.ned_of(point, other.origin)
+                    other.origin_offset = geo.ned_of(self.reference, other.origin)
         if s.vehicle.origin is None and self.reference is not None:
             s.origin_offset = geo.ned_of(self.reference, point)
 

@@ -16,15 +16,18 @@ Connection strings are the ones a MAVProxy/mavutil user knows
 
 Every link decodes with mission.wire's FrameDecoder, so garbage is dropped
 and counted per link, never fatal. Received messages go to one callback,
-``on_message(link, message, frame)``.
+``on_message(link, message, frame)``; an exception raised by the callback is
+logged and counted (``stats.callback_errors``), never allowed to stop the link.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import ipaddress
 import logging
 import os
+import socket
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -39,6 +42,11 @@ OnMessage = Callable[["Link", Message, bytes], None]
 REPIN_AFTER = 10.0
 #: Seconds between reconnection attempts of TCP and serial links.
 RECONNECT_EVERY = 1.0
+#: Seconds a TCP connection attempt may take before it is abandoned and retried.
+CONNECT_TIMEOUT = 5.0
+#: Bytes a stream link (TCP, serial) may hold unsent; frames beyond are dropped
+#: and counted (a peer that stopped reading must not grow the GCS's memory).
+MAX_TX_BUFFER = 64 * 1024
 
 
 @dataclass
@@ -50,6 +58,8 @@ class LinkStats:
     sent_bytes: int = 0
     unroutable: int = 0  # frames for a sysid this link has no address for
     address_conflicts: int = 0  # packets from a second address for a pinned sysid
+    tx_dropped: int = 0  # frames not sent because the peer is not draining its stream
+    callback_errors: int = 0  # messages whose on_message callback raised
 
     def as_dict(self) -> dict[str, int]:
         d = self.rx.as_dict()
@@ -58,6 +68,8 @@ class LinkStats:
             sent_bytes=self.sent_bytes,
             unroutable=self.unroutable,
             address_conflicts=self.address_conflicts,
+            tx_dropped=self.tx_dropped,
+            callback_errors=self.callback_errors,
         )
         return d
 
@@ -91,7 +103,13 @@ class Link:
             if not accept(sysid):
                 continue
             self.sysids.add(sysid)
-            self.on_message(self, msg, frame)
+            try:
+                self.on_message(self, msg, frame)
+            except Exception:  # the layer above must not take the link down with it
+                self.stats.callback_errors += 1
+                log.exception(
+                    "%s: on_message failed on %s from %d", self.name, msg.get_type(), sysid
+                )
 
     def _count_sent(self, frame: bytes) -> None:
         self.stats.sent += 1
@@ -147,6 +165,7 @@ class UdpInLink(Link, asyncio.DatagramProtocol):
                     self.name, sysid, *pin.addr, *addr, now - pin.last,
                 )  # fmt: skip
                 self._pins[sysid] = _Pin(addr, now)
+                self._warned.discard(sysid)
                 return True
             self.stats.address_conflicts += 1
             self.stats.rx.rejected += 1
@@ -179,16 +198,37 @@ class UdpInLink(Link, asyncio.DatagramProtocol):
 
 
 class UdpOutLink(Link, asyncio.DatagramProtocol):
-    """Sends everything to HOST:PORT and listens for the answers on its own socket."""
+    """Sends everything to HOST:PORT and listens for the answers on its own socket.
+
+    The host is resolved once, when the link opens (never a name lookup per
+    packet). The socket is bound to an ephemeral port on the loopback address
+    when the target is on the loopback, else on the wildcard address of the
+    target's family (IPv4 or IPv6).
+    """
 
     def __init__(self, connection: Connection, on_message: OnMessage) -> None:
         super().__init__(connection, on_message)
         self._decoder = FrameDecoder(counters=self.stats.rx)
         self.transport: asyncio.DatagramTransport | None = None
+        self.target: tuple[str, int] | None = None  # resolved (address, port)
 
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
-        await loop.create_datagram_endpoint(lambda: self, local_addr=("0.0.0.0", 0))
+        host, port = self.connection.address
+        infos = await loop.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+        family, _, _, _, sockaddr = infos[0]
+        self.target = sockaddr[:2]
+        loopback = ipaddress.ip_address(sockaddr[0].split("%")[0]).is_loopback
+        if family == socket.AF_INET6:
+            local = ("::1" if loopback else "::", 0)
+        else:
+            local = ("127.0.0.1" if loopback else "0.0.0.0", 0)
+        await loop.create_datagram_endpoint(lambda: self, local_addr=local, family=family)
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        assert self.transport is not None
+        return self.transport.get_extra_info("sockname")[:2]
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport  # type: ignore[assignment]
@@ -200,10 +240,10 @@ class UdpOutLink(Link, asyncio.DatagramProtocol):
         self._deliver(self._decoder, data, lambda sysid: True)
 
     def send(self, sysid: int, frame: bytes) -> bool:
-        if self.transport is None:
+        if self.transport is None or self.target is None:
             self.stats.unroutable += 1
             return False
-        self.transport.sendto(frame, self.connection.address)
+        self.transport.sendto(frame, self.target)
         self._count_sent(frame)
         return True
 
@@ -213,7 +253,13 @@ class UdpOutLink(Link, asyncio.DatagramProtocol):
 
 
 class TcpLink(Link):
-    """``tcp:HOST:PORT`` connects out and keeps reconnecting; ``tcpin`` accepts connections."""
+    """``tcp:HOST:PORT`` connects out and keeps reconnecting; ``tcpin`` accepts connections.
+
+    Each sysid is answered on the connection it was last heard on. A ``tcp``
+    link has one connection, so a frame for a vehicle not heard yet goes out
+    on it too (a SITL port that has not spoken yet). Frames for a peer whose
+    unsent data exceeds ``MAX_TX_BUFFER`` are dropped and counted.
+    """
 
     def __init__(self, connection: Connection, on_message: OnMessage) -> None:
         super().__init__(connection, on_message)
@@ -222,12 +268,25 @@ class TcpLink(Link):
         self._tasks: set[asyncio.Task] = set()
         self._server: asyncio.AbstractServer | None = None
         self._closed = False
+        #: Connections made (``tcp``: successful connects; ``tcpin``: accepted clients).
+        self.connections = 0
 
     async def open(self) -> None:
         if self.connection.kind == "tcpin":
-            self._server = await asyncio.start_server(self._serve, *self.connection.address)
+            self._server = await asyncio.start_server(self._client, *self.connection.address)
         else:
             self._spawn(self._connect_forever())
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        """Where a ``tcpin`` link listens (its bound address and port)."""
+        assert self._server is not None and self._server.sockets, "not a listening tcpin link"
+        return self._server.sockets[0].getsockname()[:2]
+
+    @property
+    def connected(self) -> bool:
+        """Whether at least one TCP connection is up."""
+        return any(not w.is_closing() for w in self._all)
 
     def _spawn(self, coro) -> None:
         task = asyncio.get_running_loop().create_task(coro)
@@ -237,8 +296,10 @@ class TcpLink(Link):
     async def _connect_forever(self) -> None:
         while not self._closed:
             try:
-                reader, writer = await asyncio.open_connection(*self.connection.address)
-            except OSError as err:
+                reader, writer = await asyncio.wait_for(
+                    asyncio.open_connection(*self.connection.address), CONNECT_TIMEOUT
+                )
+            except (OSError, TimeoutError) as err:
                 log.debug("%s: connect failed (%s); retrying", self.name, err)
                 await asyncio.sleep(RECONNECT_EVERY)
                 continue
@@ -248,9 +309,19 @@ class TcpLink(Link):
                 log.warning("%s: connection lost; reconnecting", self.name)
                 await asyncio.sleep(RECONNECT_EVERY)
 
+    async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        """A ``tcpin`` connection. Python 3.11's start_server logs a spurious error for a
+        handler task that ends cancelled (as at shutdown), so cancellation ends it quietly."""
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._serve(reader, writer)
+
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        if self._closed:
+            writer.close()
+            return
         decoder = FrameDecoder(stream=True, counters=self.stats.rx)
         self._all.append(writer)
+        self.connections += 1
 
         def accept(sysid: int) -> bool:
             self._writers[sysid] = writer
@@ -277,53 +348,84 @@ class TcpLink(Link):
         if writer is None or writer.is_closing():
             self.stats.unroutable += 1
             return False
+        if writer.transport.get_write_buffer_size() + len(frame) > MAX_TX_BUFFER:
+            self.stats.tx_dropped += 1
+            return False
         writer.write(frame)
         self._count_sent(frame)
         return True
 
     def close(self) -> None:
+        """Close every connection: gracefully (what is queued still goes out), except a
+        peer that stopped reading, whose connection is aborted."""
         self._closed = True
         if self._server is not None:
             self._server.close()
         for writer in list(self._all):
-            writer.close()
+            if writer.transport.get_write_buffer_size() >= MAX_TX_BUFFER // 2:
+                writer.transport.abort()
+            else:
+                writer.close()
         for task in list(self._tasks):
             task.cancel()
 
 
 class SerialLink(Link):
-    """``DEVICE:BAUD``: a serial port (telemetry radio), read through the event loop."""
+    """``DEVICE:BAUD``: a serial port (telemetry radio), read and written through the event loop.
+
+    The port is opened by pyserial (which sets the baud rate and raw mode) and
+    then used as a non-blocking file descriptor: reads are fed to a stream
+    decoder, and writes that the port cannot take at once are queued (up to
+    ``MAX_TX_BUFFER`` bytes, whole frames only) and flushed when it is
+    writable, so a frame is never cut. A port that fails or vanishes is
+    closed and reopened every ``RECONNECT_EVERY`` s.
+    """
 
     def __init__(self, connection: Connection, on_message: OnMessage) -> None:
         super().__init__(connection, on_message)
         self._decoder = FrameDecoder(stream=True, counters=self.stats.rx)
         self._port = None
+        self._fd: int | None = None
+        self._out = bytearray()
         self._closed = False
         self._task: asyncio.Task | None = None
 
+    @property
+    def is_open(self) -> bool:
+        return self._port is not None
+
     async def open(self) -> None:
+        """Open the port now if possible; keep (re)opening it in the background."""
+        self._try_open()
         self._task = asyncio.get_running_loop().create_task(self._keep_open())
 
-    async def _keep_open(self) -> None:
+    def _try_open(self) -> None:
         import serial  # pyserial
 
-        loop = asyncio.get_running_loop()
+        try:
+            port = serial.Serial(
+                self.connection.device, self.connection.baud, timeout=0, write_timeout=0
+            )
+        except (OSError, ValueError, serial.SerialException) as err:
+            log.debug("%s: cannot open (%s); retrying", self.name, err)
+            return
+        self._port = port
+        self._fd = port.fileno()
+        self._decoder = FrameDecoder(stream=True, counters=self.stats.rx)  # no stale tail
+        asyncio.get_running_loop().add_reader(self._fd, self._readable)
+        log.info("%s: open", self.name)
+
+    async def _keep_open(self) -> None:
         while not self._closed:
-            if self._port is None:
-                try:
-                    self._port = serial.Serial(
-                        self.connection.device, self.connection.baud, timeout=0, write_timeout=0
-                    )
-                    loop.add_reader(self._port.fileno(), self._readable)
-                    log.info("%s: open", self.name)
-                except (OSError, serial.SerialException) as err:
-                    log.debug("%s: cannot open (%s); retrying", self.name, err)
-                    self._port = None
             await asyncio.sleep(RECONNECT_EVERY)
+            if self._port is None and not self._closed:
+                self._try_open()
 
     def _readable(self) -> None:
         try:
-            data = os.read(self._port.fileno(), 4096)
+            data = os.read(self._fd, 4096)
+        except BlockingIOError:
+            return
         except OSError:
             data = b""
         if not data:
@@ -331,31 +433,63 @@ class SerialLink(Link):
             return
         self._deliver(self._decoder, data, lambda sysid: True)
 
+    def _writable(self) -> None:
+        self._flush()
+
+    def _flush(self) -> None:
+        """Write as much of the queue as the port takes now; wait for writability for the rest."""
+        if self._fd is None:
+            return
+        loop = asyncio.get_running_loop()
+        try:
+            n = os.write(self._fd, self._out) if self._out else 0
+        except BlockingIOError:
+            n = 0
+        except OSError:
+            self._drop_port()
+            return
+        del self._out[:n]
+        if self._out:
+            loop.add_writer(self._fd, self._writable)
+        else:
+            loop.remove_writer(self._fd)
+
     def _drop_port(self) -> None:
-        if self._port is not None:
-            asyncio.get_running_loop().remove_reader(self._port.fileno())
+        if self._port is None:
+            return
+        loop = asyncio.get_running_loop()
+        loop.remove_reader(self._fd)
+        loop.remove_writer(self._fd)
+        with contextlib.suppress(Exception):
             self._port.close()
-            self._port = None
+        self._port = None
+        self._fd = None
+        self._out.clear()
+        if not self._closed:
             log.warning("%s: port closed; reopening", self.name)
 
     def send(self, sysid: int, frame: bytes) -> bool:
         if self._port is None:
             self.stats.unroutable += 1
             return False
-        try:
-            self._port.write(frame)
-        except Exception:  # pyserial raises several types for a vanished port
-            self._drop_port()
-            self.stats.unroutable += 1
+        if len(self._out) + len(frame) > MAX_TX_BUFFER:
+            self.stats.tx_dropped += 1
             return False
+        queued = bool(self._out)
+        self._out += frame
+        if not queued:
+            self._flush()
+            if self._port is None:  # the write failed: the port is gone
+                self.stats.unroutable += 1
+                return False
         self._count_sent(frame)
         return True
 
     def close(self) -> None:
         self._closed = True
-        if self._port is not None:
-            with contextlib.suppress(RuntimeError):
-                asyncio.get_running_loop().remove_reader(self._port.fileno())
+        with contextlib.suppress(RuntimeError):  # no running loop: nothing registered
+            self._drop_port()
+        if self._port is not None:  # the loop was gone: close the port anyway
             self._port.close()
             self._port = None
         if self._task is not None:

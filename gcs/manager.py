@@ -256,6 +256,11 @@ class Manager:
         #: The last control cycle, for the record, and how many there have been.
         self.cycle: Cycle | None = None
         self.cycles = 0
+        self._sysids = tuple(v.sysid for v in mission.vehicles)  # record rows, mission order
+        self._leader_row = self._sysids.index(mission.leader_vehicle.sysid)
+        self._follower_rows = np.array(
+            [self._sysids.index(v.sysid) for v in mission.followers], dtype=int
+        )
         self._end_next_try = -math.inf
         rate = self.gcs.telemetry_rate
         self.streams = {
@@ -341,12 +346,11 @@ class Manager:
                 pos[i] = _now_position(f, now)
                 vel[i] = f.local_vel
             fresh[i] = ok and task.step == Step.READY and f.armed and self._in_guided(f)
+        leader_pos = _now_position(leader, now)
         cmd, self.law_state = formation.step(
             self.params,
             self.law_state,
-            formation.Leader(
-                leader.boot_time, _now_position(leader, now), leader.local_vel, leader.yaw
-            ),
+            formation.Leader(leader.boot_time, leader_pos, leader.local_vel, leader.yaw),
             formation.Followers(pos, vel, self.slots, fresh),
         )
         self.last_command = cmd
@@ -364,38 +368,45 @@ class Manager:
         errors = np.where(cmd.valid, np.linalg.norm(cmd.slot_pos - pos, axis=1), math.nan)
         self.last_errors = errors
         self._last_cycle = now
-        self._record_cycle(now, cmd, errors)
+        vel[np.isnan(pos[:, 0])] = math.nan
+        self._record_cycle(now, cmd, errors, leader_pos, pos, vel)
         return out
 
-    def _record_cycle(self, now: float, cmd: formation.Command, errors: np.ndarray) -> None:
+    def _record_cycle(
+        self,
+        now: float,
+        cmd: formation.Command,
+        errors: np.ndarray,
+        leader_pos: np.ndarray,
+        pos: np.ndarray,
+        vel: np.ndarray,
+    ) -> None:
+        """Keep the cycle (``self.cycle``) and feed the figures; rows in mission order."""
         t_rel = now - self.formation_start
         if self.profile is not None:
             c = self.profile.at(t_rel)
             segment, label = c.index, c.label
         else:
             segment, label = 0, "external"
-        states = list(self.fleet.vehicles.values())
-        n = len(states)
-        pos = np.full((n, 3), math.nan)
-        vel = np.full((n, 3), math.nan)
-        for k, s in enumerate(states):
-            if s.common_pos is not None:
-                pos[k] = _now_position(s, now)
-                vel[k] = s.local_vel
+        n = len(self._sysids)
+        lead, rows = self._leader_row, self._follower_rows
+        all_pos = np.full((n, 3), math.nan)
+        all_vel = np.full((n, 3), math.nan)
+        all_pos[lead], all_vel[lead] = leader_pos, self.fleet.leader.local_vel
+        all_pos[rows], all_vel[rows] = pos, vel
         command = np.full((n, 3), math.nan)
+        command[lead] = self._leader_cmd
+        command[rows] = np.where(cmd.valid[:, None], cmd.vel, 0.0)
         slot = np.full((n, 3), math.nan)
+        slot[rows] = cmd.slot_pos
         error = np.full(n, math.nan)
-        row = {s.sysid: k for k, s in enumerate(states)}
-        command[row[self.fleet.leader.sysid]] = self._leader_cmd
-        for i, f in enumerate(self.followers):
-            k = row[f.sysid]
-            command[k] = cmd.vel[i] if cmd.valid[i] else 0.0
-            slot[k] = cmd.slot_pos[i]
-            error[k] = errors[i]
-        self.cycle = Cycle(t_rel, now, segment, label, tuple(row), pos, vel, command, slot, error)
+        error[rows] = errors
+        self.cycle = Cycle(
+            t_rel, now, segment, label, self._sysids, all_pos, all_vel, command, slot, error
+        )
         self.cycles += 1
-        speeds = np.hypot(vel[:, 0], vel[:, 1])
-        self.metrics.add(t_rel, segment, label, errors, pos, speeds)
+        speeds = np.hypot(all_vel[:, 0], all_vel[:, 1])
+        self.metrics.add(t_rel, segment, label, errors, all_pos, speeds)
 
     # ---- the supervisor ----------------------------------------------------------------
     def tick(self, now: float) -> list[Outgoing]:
@@ -688,6 +699,7 @@ class Manager:
                     "sysid": s.sysid,
                     "flavour": s.flavour,
                     "rejected": s.rejected,
+                    "suspect_heartbeats": s.suspect_heartbeats,
                     "position_updates": s.position_updates,
                 }
                 for s in self.fleet.vehicles.values()

@@ -149,16 +149,23 @@ class FlightMetrics:
 
 
 def min_separation(positions: np.ndarray) -> tuple[float, tuple[int, int]]:
-    """Smallest distance between two known positions (rows with NaN are skipped), m."""
+    """Smallest distance between two known positions (rows with NaN are skipped), m.
+
+    Squared distances come from one matrix product on centred positions (fast
+    for hundreds of vehicles); the winning pair's distance is then recomputed
+    exactly.
+    """
     p = np.asarray(positions, dtype=float)
     known = np.flatnonzero(np.all(np.isfinite(p), axis=1))
     if len(known) < 2:
         return math.nan, (-1, -1)
-    q = p[known]
-    d = np.linalg.norm(q[:, None, :] - q[None, :, :], axis=2)
-    np.fill_diagonal(d, math.inf)
-    a, b = np.unravel_index(int(np.argmin(d)), d.shape)
-    return float(d[a, b]), (int(known[a]), int(known[b]))
+    q = p[known] - p[known].mean(axis=0)
+    sq = np.einsum("ij,ij->i", q, q)
+    d2 = sq[:, None] + sq[None, :] - 2.0 * (q @ q.T)
+    np.fill_diagonal(d2, math.inf)
+    a, b = np.unravel_index(int(np.argmin(d2)), d2.shape)
+    i, j = int(known[a]), int(known[b])
+    return float(np.linalg.norm(p[i] - p[j])), (i, j)
 
 
 def _rms(x: np.ndarray) -> float | None:

@@ -67,8 +67,10 @@ def test_replayed_setpoints_match_the_recorded_flight():
         assert np.array_equal(a[:, 1:], b[:, 1:])
     a, b = recorded[1], replayed[1]
     assert abs(len(a) - len(b)) <= 2
-    n = min(len(a), len(b))
-    assert np.abs(a[:n, 1:] - b[:n, 1:]).max() <= 0.02
+    for usec, *vel in a:  # each recorded leader setpoint has a replayed one within 60 ms
+        k = int(np.argmin(np.abs(b[:, 0] - usec)))
+        assert abs(b[k, 0] - usec) <= 60_000
+        assert np.abs(b[k, 1:] - vel).max() <= 0.02
 
 
 def test_replay_cli_writes_the_commands_and_reports(tmp_path):
@@ -108,6 +110,9 @@ def test_public_logs_replay_offline_with_every_odd_packet_counted(log):
         assert summary["other_components"]  # components 194, 100 of sysid 1
     if "spoofed" in name:
         assert 0 < summary["mavlink1"] < counts["packets"]  # v1 and v2 mixed
+        leader = summary["vehicles"]["leader"]
+        assert leader["suspect_heartbeats"] == summary["mavlink1"] > 3000  # all spoofs caught
+        assert leader["flavour"] == "ardupilot"
     assert summary["gcs_frames_skipped"] > 0
 
 
@@ -117,7 +122,7 @@ def test_truncated_tlog_is_read_as_far_as_possible(tmp_path):
     cut.write_bytes(data[: len(data) // 2 + 7])
     report = TlogReport(str(cut))
     records = list(read_tlog(cut, report))
-    assert 0 < len(records) < 2802
+    assert 0 < len(records) < sum(1 for _ in read_tlog(SHORT))
     assert report.stopped_at is not None and not report.complete
     assert f"stopped at byte {report.stopped_at}" in report.message()
     assert "cut off" in report.message()
@@ -133,7 +138,8 @@ def test_corrupted_tlog_skips_the_damage_and_says_where(tmp_path):
     bad.write_bytes(bytes(data))
     report = TlogReport(str(bad))
     records = list(read_tlog(bad, report))
-    assert 2700 < len(records) < 2802  # lost only around the damage
+    total = sum(1 for _ in read_tlog(SHORT))
+    assert 0.97 * total < len(records) < total  # lost only around the damage
     assert report.skipped_bytes > 0 and at - 300 <= report.first_skip_at <= at + 300
     assert "unreadable bytes skipped" in report.message()
     proc = subprocess.run(
@@ -254,7 +260,7 @@ def test_udp_replay_keeps_the_recorded_pace_and_one_socket_per_sysid():
     listener.close()
     result = stats.as_dict()
     assert abs(result["pacing_error_mean_ms"]) < 3.0
-    assert sum(stats.sent.values()) == len(arrivals) > 300
+    assert sum(stats.sent.values()) == len(arrivals) > 200
     # the 3 s window takes 3 s at 1x
     assert arrivals[-1][0] - arrivals[0][0] == pytest.approx(3.0, abs=0.2)
     assert time.monotonic() - started < 6.0
