@@ -48,6 +48,29 @@ def _radii(lat_deg: float) -> tuple[float, float]:
     return _A * (1.0 - _E2) / (w * math.sqrt(w)), _A / math.sqrt(w)
 
 
+class TangentPlane:
+    """The NED tangent plane at a reference point: its scale factors, for scalar conversions.
+
+    ``geodetic(n, e, d)`` is ``geodetic_of`` for one point in plain float
+    arithmetic (the simulator calls it for every GLOBAL_POSITION_INT it sends).
+    """
+
+    def __init__(self, reference: Geodetic) -> None:
+        r_m, r_n = _radii(reference.lat)
+        self.reference = reference
+        self.north_radius = r_m + reference.alt  # m per rad of latitude
+        self.east_radius = (r_n + reference.alt) * math.cos(math.radians(reference.lat))
+
+    def geodetic(self, north: float, east: float, down: float) -> tuple[float, float, float]:
+        """(lat deg, lon deg, alt m) of a NED point relative to the reference."""
+        ref = self.reference
+        return (
+            ref.lat + math.degrees(north / self.north_radius),
+            ref.lon + math.degrees(east / self.east_radius),
+            ref.alt - down,
+        )
+
+
 def ned_of(reference: Geodetic, point: Geodetic) -> np.ndarray:
     """Position of ``point`` in the NED frame whose origin is ``reference``, m, shape (3,)."""
     r_m, r_n = _radii(reference.lat)
@@ -63,11 +86,9 @@ def geodetic_of(reference: Geodetic, ned: np.ndarray) -> np.ndarray:
     ``ned`` has shape (..., 3); the result has the same shape.
     """
     ned = np.asarray(ned, dtype=float)
-    r_m, r_n = _radii(reference.lat)
+    plane = TangentPlane(reference)
     out = np.empty_like(ned)
-    out[..., 0] = reference.lat + np.degrees(ned[..., 0] / (r_m + reference.alt))
-    out[..., 1] = reference.lon + np.degrees(
-        ned[..., 1] / ((r_n + reference.alt) * math.cos(math.radians(reference.lat)))
-    )
+    out[..., 0] = reference.lat + np.degrees(ned[..., 0] / plane.north_radius)
+    out[..., 1] = reference.lon + np.degrees(ned[..., 1] / plane.east_radius)
     out[..., 2] = reference.alt - ned[..., 2]
     return out

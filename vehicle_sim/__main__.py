@@ -5,20 +5,42 @@ Examples::
     python -m vehicle_sim                          # one ArduCopter-like vehicle
     python -m vehicle_sim --count 5 --flavour px4  # five PX4-like vehicles, sysids 1..5
     python -m vehicle_sim --mission mission/paper_table3.yaml --speedup 5
+    python -m vehicle_sim --connect udpin:127.0.0.1:0   # listen on a free port (printed)
+
+Once every socket is bound it prints one line per vehicle, which tools that
+start it can wait for and parse::
+
+    vehicle_sim: sysid 1 udpin:127.0.0.1:40123
+    vehicle_sim: sysid 1 udpout:127.0.0.1:14550 from 0.0.0.0:53211
 """
 
 from __future__ import annotations
 
-import argparse
-import asyncio
+import os
 import signal
 import sys
-import time
+from types import FrameType
 
-from mission.connection import ConnectionStringError, parse_connection
-from mission.model import DEFAULT_REFERENCE
-from vehicle_sim.autopilot import Options
-from vehicle_sim.simulator import Simulator, line_specs, mission_specs
+
+def _stop_now(signum: int, frame: FrameType | None) -> None:
+    """SIGINT/SIGTERM before the event loop runs (importing, compiling): a clean exit, now."""
+    os.write(sys.stdout.fileno(), b"vehicle_sim: stopped while starting\n")
+    raise SystemExit(0)
+
+
+if __name__ == "__main__":  # before the heavy imports below, which take a while
+    for _sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(_sig, _stop_now)
+
+import argparse  # noqa: E402
+import asyncio  # noqa: E402
+import time  # noqa: E402
+
+from mission.connection import ConnectionStringError, parse_connection  # noqa: E402
+from mission.model import DEFAULT_REFERENCE  # noqa: E402
+from vehicle_sim.autopilot import Options  # noqa: E402
+from vehicle_sim.endpoint import VehicleSocket  # noqa: E402
+from vehicle_sim.simulator import Simulator, line_specs, mission_specs  # noqa: E402
 
 
 def parser() -> argparse.ArgumentParser:
@@ -27,8 +49,10 @@ def parser() -> argparse.ArgumentParser:
         description=(
             "Simulated quadrotors (the paper's model) that speak MAVLink 2 like ArduCopter or "
             "PX4, one UDP socket per vehicle. Each vehicle boots landed and disarmed at its "
-            "start point, which is also its local origin (like SITL instances). Stop with "
-            "Ctrl-C (SIGINT) or SIGTERM."
+            "start point, which is also its local origin (like SITL instances). Once its "
+            "sockets are bound it prints one line per vehicle: 'vehicle_sim: sysid S "
+            "udpin:HOST:PORT' or 'vehicle_sim: sysid S udpout:HOST:PORT from HOST:PORT'. "
+            "Stop with Ctrl-C (SIGINT) or SIGTERM (exit status 0)."
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -56,8 +80,9 @@ def parser() -> argparse.ArgumentParser:
         default=None,
         metavar="URL",
         help=(
-            "udpout:HOST:PORT sends to a GCS there (every vehicle from its own socket); "
-            "udpin:HOST:PORT listens, vehicle i on PORT+i. Default: udpout:127.0.0.1:14550, "
+            "udpout:HOST:PORT sends to a GCS there (every vehicle from its own socket) and "
+            "answers whoever talks to it; udpin:HOST:PORT listens, vehicle i on PORT+i (PORT 0: "
+            "each vehicle on a free port, printed at start). Default: udpout:127.0.0.1:14550, "
             "or with --mission the mirror of each vehicle's (or the GCS's) link"
         ),
     )
@@ -86,6 +111,9 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the simulator until SIGINT or SIGTERM (or --duration); returns the exit status."""
+    for sig in (signal.SIGINT, signal.SIGTERM):  # until the event loop takes them over
+        signal.signal(sig, _stop_now)
     args = parser().parse_args(argv)
     try:
         connect = parse_connection(args.connect) if args.connect else None
@@ -141,9 +169,21 @@ async def _run(sim: Simulator, speedup: float, duration: float | None) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
-    await sim.run(speedup, stop, duration)
+    await sim.run(speedup, stop, duration, on_open=lambda socks: _report(sim, socks))
     print(f"vehicle_sim: stopped at t = {sim.t:.1f} s", flush=True)
     return 0
+
+
+def _report(sim: Simulator, sockets: list[VehicleSocket]) -> None:
+    """One line per vehicle: its sysid and where it listens or sends."""
+    for spec, sock in zip(sim.specs, sockets, strict=True):
+        host, port = sock.local_address
+        conn = sock.connection
+        if conn.kind == "udpin":
+            print(f"vehicle_sim: sysid {spec.sysid} udpin:{host}:{port}")
+        else:
+            print(f"vehicle_sim: sysid {spec.sysid} {conn} from {host}:{port}")
+    sys.stdout.flush()
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from vehicle_sim import control as C
 from vehicle_sim.control import ControlParams
+from vehicle_sim.physics import QUAT
 from vehicle_sim.vehicles import Vehicles
 
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
@@ -55,6 +56,19 @@ SUPPORTED_FRAMES = (
     mavlink.MAV_FRAME_BODY_NED,
     mavlink.MAV_FRAME_BODY_OFFSET_NED,
 )
+
+
+def euler_of(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """Roll, pitch, yaw (rad, ZYX) of one attitude quaternion (w, x, y, z), body FRD -> NED.
+
+    The same formulas as ``physics.euler_angles``, in scalar math: telemetry
+    asks for one vehicle at a time, where the numpy version costs tens of
+    microseconds per call whatever the fleet size.
+    """
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = math.asin(min(max(2.0 * (w * y - z * x), -1.0), 1.0))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
 
 
 @dataclass
@@ -97,7 +111,9 @@ class Setpoint:
     acc: np.ndarray | None
     yaw: float | None
     yaw_rate: float | None
-    # as received, for the POSITION_TARGET_LOCAL_NED echo (local frame)
+    # for the POSITION_TARGET_LOCAL_NED echo: the mask as received, and the target
+    # converted to the local NED frame (x, y, z, vx, vy, vz, afx, afy, afz, yaw,
+    # yaw_rate; 0 where the mask ignores a field), as ArduCopter and PX4 report it
     type_mask: int = 0
     local: tuple[float, ...] = ()
 
@@ -149,6 +165,10 @@ class Autopilot:
         self.v = vehicles
         self.i = index
         self.sysid = sysid
+        # this vehicle's setpoint row (a view) and the fleet's landed flags: the arrays
+        # are allocated once by Vehicles and updated in place
+        self._row = vehicles.setpoint[index]
+        self._landed = vehicles.landed
         #: World NED position of this vehicle's local origin (its EKF origin), m.
         self.origin = np.asarray(origin, dtype=float).copy()
         #: World NED position of home (where it booted), m.
@@ -158,7 +178,7 @@ class Autopilot:
         vehicles.set_control_params(index, self.control_params)
         self.flight = _Flight()
         self.flight.hold_pos = self.home.copy()
-        self.flight.hold_yaw = float(vehicles.euler()[index, 2])
+        self.flight.hold_yaw = self.yaw
         self.events: list[Event] = []
         self.estimate_ready = False
         self.origin_locked = False
@@ -202,7 +222,7 @@ class Autopilot:
 
     @property
     def landed(self) -> bool:
-        return bool(self.v.landed[self.i])
+        return bool(self._landed[self.i])
 
     @property
     def local_position(self) -> np.ndarray:
@@ -213,6 +233,11 @@ class Autopilot:
     def velocity(self) -> np.ndarray:
         """Velocity, NED, m/s."""
         return self.v.vel[self.i].copy()
+
+    @property
+    def yaw(self) -> float:
+        """Heading (ZYX yaw), rad, from north towards east."""
+        return euler_of(*self.v.state[self.i, QUAT].tolist())[2]
 
     @property
     def setpoint(self) -> Setpoint | None:
@@ -257,7 +282,7 @@ class Autopilot:
             f.armed_at = t
             f.landed_since = t
             f.hold_pos = self.v.pos[self.i].copy()
-            f.hold_yaw = float(self.v.euler()[self.i, 2])
+            f.hold_yaw = self.yaw
             self._set_home(t)
             return ACCEPTED
         if not f.armed:
@@ -311,7 +336,7 @@ class Autopilot:
         a = max(self.control_params.accel_max_xy, 0.5)
         f.hold_pos = pos + vel * np.linalg.norm(vel) / (2.0 * a)
         f.hold_pos[2] = pos[2]
-        f.hold_yaw = float(self.v.euler()[self.i, 2])
+        f.hold_yaw = self.yaw
         f.setpoint = None
         self.v.mode[self.i] |= C.RESET_REF
 
@@ -368,7 +393,7 @@ class Autopilot:
         ):
             self.setpoints_rejected += 1
             return False
-        yaw_now = float(self.v.euler()[self.i, 2])
+        yaw_now = self.yaw
         body = frame in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED)
         if body:
             c, s = math.cos(yaw_now), math.sin(yaw_now)
@@ -389,7 +414,13 @@ class Autopilot:
             yaw=yaw_target,
             yaw_rate=yaw_rate if use_rate and not use_yaw else None,
             type_mask=type_mask,
-            local=(*pos, *vel, *acc, yaw, yaw_rate),
+            local=(
+                *((world_pos - self.origin).tolist() if use_pos else (0.0, 0.0, 0.0)),
+                *(v.tolist() if use_vel else (0.0, 0.0, 0.0)),
+                *(a.tolist() if use_acc else (0.0, 0.0, 0.0)),
+                yaw_target if yaw_target is not None else 0.0,
+                yaw_rate if use_rate else 0.0,
+            ),
         )
         self.setpoints_received += 1
         if t - self._stream_last > 0.5:
@@ -432,12 +463,12 @@ class Autopilot:
             if f.taking_off and not landed and self.v.pos[self.i, 2] <= f.takeoff_z + 0.05:
                 self.takeoff_complete(t)
             self.check_auto_disarm(t)
-        self._write_row(t, dt)
+        self._write_row(t, dt, landed)
 
     def takeoff_complete(self, t: float) -> None:
         f = self.flight
         f.taking_off = False
-        f.hold_yaw = float(self.v.euler()[self.i, 2])
+        f.hold_yaw = self.yaw
 
     def check_auto_disarm(self, t: float) -> None:
         f = self.flight
@@ -461,13 +492,14 @@ class Autopilot:
         """Yaw target and yaw rate when a setpoint gives neither (flavour rule)."""
         return self.flight.hold_yaw, None
 
-    def _write_row(self, t: float, dt: float) -> None:
+    def _write_row(self, t: float, dt: float, landed: bool) -> None:
         f = self.flight
         i = self.i
-        row = self.v.setpoint[i]
-        bits = int(self.v.mode[i]) & C.RESET_REF
+        row = self._row
+        mode = self.v.mode
+        bits = int(mode[i]) & C.RESET_REF
         if not f.armed:
-            self.v.mode[i] = bits
+            mode[i] = bits
             return
         behaviour = self.mode_behaviour()
         if f.taking_off:
@@ -477,8 +509,8 @@ class Autopilot:
         wants_air = behaviour in ("takeoff",) or (
             behaviour == "guided" and self.can_leave_ground_on_setpoints()
         )
-        if self.landed and not wants_air:
-            self.v.mode[i] = bits | C.ARMED
+        if landed and not wants_air:
+            mode[i] = bits | C.ARMED
             row[C.SP_POS] = self.v.pos[i]
             row[C.SP_VEL] = 0.0
             row[C.SP_ACC] = 0.0
@@ -502,7 +534,7 @@ class Autopilot:
             bits |= C.POS_XY | C.POS_Z
         else:
             row[C.SP_VEL] = 0.0
-        self.v.mode[i] = bits
+        mode[i] = bits
 
     def can_leave_ground_on_setpoints(self) -> bool:
         """Whether setpoints alone can lift the vehicle off (PX4 offboard: yes)."""
@@ -657,6 +689,18 @@ class ArduCopter(Autopilot):
         if self.mode != self.GUIDED:
             return FAILED
         return super().takeoff(t, altitude)
+
+    def takeoff_complete(self, t: float) -> None:
+        super().takeoff_complete(t)
+        if self.mode == self.GUIDED:
+            # GUIDED goes on holding the takeoff target as a position target (it
+            # does not time out), so the vehicle settles at the altitude asked for
+            f = self.flight
+            target = f.hold_pos.copy()
+            target[2] = f.takeoff_z
+            mask = _IGNORE_VEL | _IGNORE_ACC | _IGNORE_YAW | _IGNORE_YAW_RATE
+            local = (*(target - self.origin).tolist(), *(0.0,) * 8)
+            f.setpoint = Setpoint(t, target, None, None, None, None, mask, local)
 
     def heartbeat_base_mode(self) -> int:
         base = (

@@ -37,6 +37,7 @@ from vehicle_sim.autopilot import (
     HomeSet,
     OriginSet,
     StatusText,
+    euler_of,
 )
 
 COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
@@ -127,6 +128,11 @@ class Endpoint:
             msg_id: 1.0 / hz for msg_id, hz in _DEFAULT_RATES[autopilot.flavour].items()
         }
         self._due: dict[int, float] = dict.fromkeys(self._intervals, 0.0)
+        #: Earliest time anything in _due is due (poll skips the scan before it).
+        self._next_due = 0.0
+        # The vehicle's state row as a list, taken once per poll (None: read it afresh).
+        self._snap: list[float] | None = None
+        self._plane = geo.TangentPlane(reference)
         self._pending: list[Message] = []
         self._recent: list[_RecentCommand] = []
         self._producers: dict[int, Callable[[float], Message | None]] = {
@@ -173,21 +179,40 @@ class Endpoint:
 
     def poll(self, t: float) -> list[bytes]:
         """Frames due at ``t``: streamed telemetry and what autopilot events call for."""
-        for event in self.ap.events:
-            if isinstance(event, StatusText):
-                self._queue_text(event.severity, event.text)
-            elif isinstance(event, OriginSet):
-                self._queue_produced(mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, t)
-            elif isinstance(event, HomeSet):
-                self._queue_produced(mavlink.MAVLINK_MSG_ID_HOME_POSITION, t)
-        self.ap.events.clear()
-        for msg_id, interval in self._intervals.items():
-            due = self._due.get(msg_id, 0.0)
-            if t + 1e-9 < due:
-                continue
-            self._queue_produced(msg_id, t)
-            self._due[msg_id] = due + interval if t - due < interval else t + interval
-        return self._flush()
+        if self.ap.events:
+            for event in self.ap.events:
+                if isinstance(event, StatusText):
+                    self._queue_text(event.severity, event.text)
+                elif isinstance(event, OriginSet):
+                    self._queue_produced(mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, t)
+                elif isinstance(event, HomeSet):
+                    self._queue_produced(mavlink.MAVLINK_MSG_ID_HOME_POSITION, t)
+            self.ap.events.clear()
+        if t + 1e-9 >= self._next_due:
+            # one read of the state row for every message due now
+            self._snap = self.ap.v.state[self.ap.i].tolist()
+            try:
+                next_due = math.inf
+                for msg_id, interval in self._intervals.items():
+                    due = self._due.get(msg_id, 0.0)
+                    if t + 1e-9 >= due:
+                        self._queue_produced(msg_id, t)
+                        due = due + interval if t - due < interval else t + interval
+                        self._due[msg_id] = due
+                    next_due = min(next_due, due)
+                self._next_due = next_due
+            finally:
+                self._snap = None
+        return self._flush() if self._pending else []
+
+    def _schedule(self, msg_id: int, interval: float | None, t: float) -> None:
+        """Stream ``msg_id`` every ``interval`` s from ``t`` on (None: stop streaming it)."""
+        if interval is None:
+            self._intervals.pop(msg_id, None)
+            return
+        self._intervals[msg_id] = interval
+        self._due[msg_id] = t
+        self._next_due = min(self._next_due, t)
 
     def stream_rate(self, msg_id: int) -> float:
         """Current stream rate of a message, Hz (0: not streamed)."""
@@ -229,7 +254,8 @@ class Endpoint:
 
     # ---- telemetry producers -------------------------------------------------------
     def _ms(self, t: float) -> int:
-        return int(t * 1000.0) & 0xFFFFFFFF
+        """time_boot_ms of ``t``: rounded, not truncated (8.03 s * 1000 is 8029.999...)."""
+        return round(t * 1000.0) & 0xFFFFFFFF
 
     def _usec(self, t: float) -> int:
         return int((self.epoch + t) * 1e6)
@@ -270,47 +296,56 @@ class Endpoint:
             mavlink.MAV_VTOL_STATE_UNDEFINED, self.ap.landed_state()
         )
 
+    def _state(self) -> list[float]:
+        """The vehicle's physics state row (physics.py's layout) as floats."""
+        if self._snap is not None:
+            return self._snap
+        return self.ap.v.state[self.ap.i].tolist()
+
     def _attitude(self, t: float) -> Message:
-        v = self.ap.v
-        roll, pitch, yaw = v.euler()[self.ap.i]
-        p, q, r = v.rates[self.ap.i]
-        return mavlink.MAVLink_attitude_message(self._ms(t), roll, pitch, yaw, p, q, r)
+        s = self._state()
+        roll, pitch, yaw = euler_of(*s[6:10])
+        return mavlink.MAVLink_attitude_message(self._ms(t), roll, pitch, yaw, *s[10:13])
 
     def _local_position(self, t: float) -> Message | None:
         if not self.ap.estimate_ready:
             return None
-        x, y, z = self.ap.local_position
-        vx, vy, vz = self.ap.velocity
-        return mavlink.MAVLink_local_position_ned_message(self._ms(t), x, y, z, vx, vy, vz)
+        s = self._state()
+        ox, oy, oz = self.ap.origin.tolist()
+        return mavlink.MAVLink_local_position_ned_message(
+            self._ms(t), s[0] - ox, s[1] - oy, s[2] - oz, s[3], s[4], s[5]
+        )
 
-    def _geodetic(self, world: np.ndarray) -> Geodetic:
-        lat, lon, alt = geo.geodetic_of(self.reference, world)
-        return Geodetic(float(lat), float(lon), float(alt))
+    def _geodetic(self, world: np.ndarray | list[float]) -> Geodetic:
+        """Geodetic point of a world NED position (geo.geodetic_of, in scalar math)."""
+        return Geodetic(*self._plane.geodetic(float(world[0]), float(world[1]), float(world[2])))
 
     def _global_position(self, t: float) -> Message | None:
         if not self.ap.estimate_ready:
             return None
-        ap = self.ap
-        pos = ap.v.pos[ap.i]
-        lat, lon, alt = self._geodetic(pos).to_mavlink()
-        vel = ap.velocity
-        yaw = math.degrees(float(ap.v.euler()[ap.i, 2])) % 360.0
-        rel = round((ap.home[2] - pos[2]) * 1000.0)
+        # the arithmetic of _geodetic(...).to_mavlink() and euler_of, inlined: this is
+        # the most frequent message of a streaming fleet
+        x, y, z, vx, vy, vz, w, qx, qy, qz = self._state()[:10]
+        lat, lon, alt = self._plane.geodetic(x, y, z)
+        yaw = math.atan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
         return mavlink.MAVLink_global_position_int_message(
             self._ms(t),
-            lat,
-            lon,
-            alt,
-            rel,
-            *(int(np.clip(round(c * 100.0), -32768, 32767)) for c in vel),
-            round(yaw * 100.0) % 36000,
+            round(lat * 1e7),
+            round(lon * 1e7),
+            round(alt * 1e3),
+            round((float(self.ap.home[2]) - z) * 1000.0),
+            min(max(round(vx * 100.0), -32768), 32767),
+            min(max(round(vy * 100.0), -32768), 32767),
+            min(max(round(vz * 100.0), -32768), 32767),
+            round(math.degrees(yaw) % 360.0 * 100.0) % 36000,
         )
 
     def _gps_raw(self, t: float) -> Message:
         ap = self.ap
         ready = ap.estimate_ready
-        lat, lon, alt = self._geodetic(ap.v.pos[ap.i]).to_mavlink() if ready else (0, 0, 0)
-        vel = ap.velocity
+        s = self._state()
+        lat, lon, alt = self._geodetic(s).to_mavlink() if ready else (0, 0, 0)
+        vel = s[3:6]
         speed = math.hypot(vel[0], vel[1])
         cog = math.degrees(math.atan2(vel[1], vel[0])) % 360.0
         return mavlink.MAVLink_gps_raw_int_message(
@@ -328,10 +363,11 @@ class Endpoint:
 
     def _vfr_hud(self, t: float) -> Message:
         ap = self.ap
-        vel = ap.velocity
-        yaw = math.degrees(float(ap.v.euler()[ap.i, 2])) % 360.0
+        s = self._state()
+        vel = s[3:6]
+        yaw = math.degrees(euler_of(*s[6:10])[2]) % 360.0
         throttle = round(100.0 * float(np.mean(ap.v.throttle[ap.i])))
-        alt = self.reference.alt - float(ap.v.pos[ap.i, 2])
+        alt = self.reference.alt - s[2]
         speed = math.hypot(vel[0], vel[1])
         return mavlink.MAVLink_vfr_hud_message(
             speed, speed, round(yaw) % 360, throttle, alt, -vel[2]
@@ -481,16 +517,12 @@ class Endpoint:
         if msg_id not in self._producers:
             return FAILED
         if interval_us < 0:
-            self._intervals.pop(msg_id, None)
+            self._schedule(msg_id, None, t)
         elif interval_us == 0:
             default = _DEFAULT_RATES[self.ap.flavour].get(msg_id)
-            if default:
-                self._intervals[msg_id] = 1.0 / default
-            else:
-                self._intervals.pop(msg_id, None)
+            self._schedule(msg_id, 1.0 / default if default else None, t)
         else:
-            self._intervals[msg_id] = max(interval_us * 1e-6, 0.001)
-        self._due[msg_id] = t
+            self._schedule(msg_id, max(interval_us * 1e-6, 0.001), t)
         return ACCEPTED
 
     def _on_request_data_stream(self, msg: Message, t: float) -> None:
@@ -503,10 +535,9 @@ class Endpoint:
         for group in groups:
             for msg_id in group:
                 if msg.start_stop and msg.req_message_rate > 0:
-                    self._intervals[msg_id] = 1.0 / msg.req_message_rate
-                    self._due[msg_id] = t
+                    self._schedule(msg_id, 1.0 / msg.req_message_rate, t)
                 else:
-                    self._intervals.pop(msg_id, None)
+                    self._schedule(msg_id, None, t)
 
     def _on_set_mode(self, msg: Message, t: float) -> None:
         self.ap.set_mode(t, msg.custom_mode)  # no COMMAND_ACK, as on ArduCopter

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -111,8 +111,11 @@ class Simulator:
         self._frames += 1
         self.t = t_next
         out: list[tuple[int, bytes]] = []
+        t = self.t
         for i, ep in enumerate(self.endpoints):
-            out.extend((i, frame) for frame in ep.poll(self.t))
+            frames = ep.poll(t)
+            if frames:
+                out.extend((i, frame) for frame in frames)
         return out
 
     def deliver(self, index: int, data: bytes) -> tuple[list[bytes], bool]:
@@ -130,8 +133,14 @@ class Simulator:
         speedup: float = 1.0,
         stop: asyncio.Event | None = None,
         duration: float | None = None,
+        on_open: Callable[[list[VehicleSocket]], None] | None = None,
     ) -> None:
-        """Fly live over UDP at ``speedup`` x real time until ``stop`` is set or ``duration`` s."""
+        """Fly live over UDP at ``speedup`` x real time until ``stop`` is set or ``duration`` s.
+
+        ``on_open`` is called with the vehicles' sockets (in ``specs`` order)
+        once they are all bound, e.g. to report the ports a ``udpin`` on port 0
+        was given.
+        """
         if not speedup > 0:
             raise ValueError(f"speedup must be positive, got {speedup}")
         stop = stop or asyncio.Event()
@@ -142,6 +151,11 @@ class Simulator:
                     raise ValueError(f"vehicle {spec.sysid} has no connection")
                 sock = VehicleSocket(spec.connection, lambda data, i=i: self.deliver(i, data))
                 sockets.append(await sock.open())
+            # compile the physics kernel now, not in the first frame: the clock must
+            # not start with a catch-up burst of speedup x the compile time
+            self.vehicles.step(0)
+            if on_open is not None:
+                on_open(sockets)
             wall0 = time.monotonic() - self.t / speedup
             while not stop.is_set():
                 now = (time.monotonic() - wall0) * speedup
@@ -160,8 +174,9 @@ class Simulator:
 def spread_connections(connection: Connection, n: int) -> list[Connection]:
     """One connection per vehicle from one string: ``udpout`` is shared (each
     vehicle sends from its own socket, like SITL instances all sending to one
-    GCS port); ``udpin`` gives vehicle i the port PORT + i."""
-    if connection.kind == "udpin":
+    GCS port); ``udpin`` gives vehicle i the port PORT + i (port 0: every
+    vehicle a free port of its own)."""
+    if connection.kind == "udpin" and connection.port != 0:
         return [
             Connection("udpin", host=connection.host, port=connection.port + i) for i in range(n)
         ]
