@@ -17,10 +17,15 @@ slot (forward, right) of follower i (DESIGN.md, "The formation law"):
    feedforward          dp_i*/dt = v_L + ψ̇_L R(ψ_L) J s_i
 4. altitude             v_z = k_z (z_L + slot_down − z_i) + v_L,z; yaw held or = ψ_L
 5. what a real controller needs: horizontal speed and acceleration limits,
+   the PI correction capped at sqrt(2 max_accel |e|) so a follower far from
+   its slot arrives without overshooting (a vehicle that brakes at max_accel
+   cannot stop from a faster approach; no effect below |e| = 2 max_accel/kp²),
    anti-windup (no integration while saturated, and a bound), integrator
    reset when a follower (re)joins, non-finite input refused;
 6. the course is trusted above ``course_trust_speed`` and frozen below
-   ``course_freeze_speed`` (hysteresis); at start it is the leader's yaw;
+   ``course_freeze_speed`` (hysteresis); at start it is the leader's yaw; the
+   formation's frame follows it at most ``course_max_rate`` (a hand-flown
+   leader can reverse at once, which would jump every slot across);
 7. beyond the paper: the slot's acceleration
    d²p_i*/dt² = a_L + ψ̈ R J s_i − ψ̇² R s_i as an acceleration feedforward,
    and an optional prediction of every state ``lead_time`` ahead (leader and
@@ -157,11 +162,12 @@ def _update_course(p: Formation, st: LawState, leader: Leader, dt: float) -> Law
         trusted = True
     course, rate, rate_acc = st.course, st.course_rate, st.course_accel
     if trusted:
-        measured = math.atan2(v[1], v[0])
+        turn = wrap(math.atan2(v[1], v[0]) - st.course)
+        limit = p.course_max_rate * dt
+        course = wrap(st.course + min(max(turn, -limit), limit))
         if st.course_trusted and dt > 0:
-            rate += alpha * (wrap(measured - st.course) / dt - rate)
+            rate += alpha * (wrap(course - st.course) / dt - rate)
             rate_acc += alpha * ((rate - st.course_rate) / dt - rate_acc)
-        course = measured
     else:
         rate = rate_acc = 0.0
     return replace(
@@ -243,7 +249,12 @@ def step(
     ff = lv[:2] + rate * (s @ (r @ J).T)  # v_L + ψ̇ R J s_i
     trial = integral + err * dt
     np.clip(trial, -p.integrator_limit, p.integrator_limit, out=trial)
-    cmd = (kp * err + ki * trial) @ r.T + ff
+    correction = kp * err + ki * trial  # leader frame
+    size = np.hypot(correction[:, 0], correction[:, 1])
+    cap = np.sqrt(2.0 * p.max_accel * np.hypot(err[:, 0], err[:, 1]))
+    capped = size > cap
+    correction[capped] *= (cap[capped] / size[capped])[:, None]
+    cmd = correction @ r.T + ff
 
     # saturation: speed, then acceleration (rate of change of the command)
     speed = np.linalg.norm(cmd, axis=1)

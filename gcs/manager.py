@@ -163,8 +163,9 @@ class Commands:
 
 
 def _airborne(s: VehicleState) -> bool:
-    """Armed and flying: EXTENDED_SYS_STATE says so, or (without it) 1 m above its origin."""
-    if not s.armed:
+    """Armed, flying and no longer climbing: EXTENDED_SYS_STATE says it is in the air (or,
+    without it, it is 1 m above its origin) and its vertical speed is under 0.3 m/s."""
+    if not s.armed or s.local_vel is None or abs(float(s.local_vel[2])) >= 0.3:
         return False
     if s.landed_state != mavlink.MAV_LANDED_STATE_UNDEFINED:
         return s.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
@@ -493,7 +494,7 @@ class Manager:
         return out
 
     def _watch(self, s: VehicleState, task: _Task, now: float) -> None:
-        """An external leader: ask for its telemetry; ready once it is seen flying."""
+        """An external leader: ask for its telemetry; ready once it is seen flying level."""
         if task.step == Step.WAIT:
             self._request_streams(s)
             self._set_step(s, task, Step.STREAMS, now)

@@ -15,8 +15,8 @@ Over UDP (``--to``)::
 
 plays the vehicle-side frames at their recorded pace (or K times faster),
 each recorded sysid from its own UDP socket (gcs/link.py), so a live GCS sees
-the vehicles it would see in flight; its answers are received and counted,
-not acted on.
+the vehicles it would see in flight, bad frames included (the sender is read
+from the header); its answers are received and counted, not acted on.
 
 A damaged tlog is read as far as it can be: records that do not parse are
 skipped by resynchronising on the next plausible record, and the reader says
@@ -257,6 +257,12 @@ class UdpReplayStats:
         }
 
 
+def _source_sysid(frame: bytes) -> int | None:
+    """The sender's sysid from a frame's header, without decoding (or checking) it."""
+    at = 5 if frame[0] == STX_V2 else 3
+    return frame[at] if len(frame) > at else None
+
+
 def vehicle_sysids(tlog: str | Path) -> list[int]:
     """Source sysids of a tlog that are not ground stations (no MAV_TYPE_GCS heartbeat, not 255)."""
     decoder = FrameDecoder()
@@ -300,7 +306,6 @@ async def replay_udp(
     def answered(link: Link, msg: Message, frame: bytes) -> None:
         stats.answers[(msg.get_srcSystem(), msg.get_type())] += 1
 
-    decoder = FrameDecoder()
     plan: list[tuple[float, int, bytes]] = []
     first_usec: int | None = None
     for rec in read_tlog(tlog, report):
@@ -308,9 +313,9 @@ async def replay_udp(
         t = (rec.usec - first_usec) / 1e6
         if t < start or (end is not None and t > end):
             continue
-        for msg, frame in decoder.feed(rec.frame):
-            if msg.get_srcSystem() in chosen:
-                plan.append((t - start, msg.get_srcSystem(), frame))
+        sysid = _source_sysid(rec.frame)  # from the header: bad frames are played too
+        if sysid in chosen:
+            plan.append((t - start, sysid, rec.frame))
     try:
         for sysid in sorted({s for _, s, _ in plan}):
             link = UdpOutLink(target, answered)

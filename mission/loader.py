@@ -75,7 +75,7 @@ _FORMATION_KEYS = (
 )  # fmt: skip
 _GAINS_KEYS = ("forward", "lateral", "vertical")
 _PI_KEYS = ("kp", "ki")
-_COURSE_KEYS = ("trust_speed", "freeze_speed")
+_COURSE_KEYS = ("trust_speed", "freeze_speed", "max_rate")
 _LEADER_KEYS = ("mode", "heading", "segments")
 _SEGMENT_KEYS = {
     "hold": ("type", "duration", "label"),
@@ -577,10 +577,14 @@ def _formation(top: _Map) -> Formation:
         if v is not None:
             vertical_kp = v.read("kp", _num(gt=0, unit="1/s"), d.vertical_kp)
     trust, freeze = d.course_trust_speed, d.course_freeze_speed
+    max_rate = d.course_max_rate
     c = m.sub("course", _COURSE_KEYS)
     if c is not None:
         trust = c.read("trust_speed", _num(gt=0, unit="m/s"), trust)
         freeze = c.read("freeze_speed", _num(ge=0, unit="m/s"), freeze)
+        max_rate = math.radians(
+            c.read("max_rate", _num(gt=0, unit="deg/s"), math.degrees(max_rate))
+        )
         if not m.errs.failed("formation.course") and freeze >= trust:
             given = "freeze_speed" if c.has("freeze_speed") else "trust_speed"
             m.errs.add(
@@ -599,6 +603,7 @@ def _formation(top: _Map) -> Formation:
         integrator_limit=m.read("integrator_limit", _num(ge=0, unit="m·s"), d.integrator_limit),
         course_trust_speed=trust,
         course_freeze_speed=freeze,
+        course_max_rate=max_rate,
         estimate_tau=m.read("estimate_tau", _num(gt=0, unit="s"), d.estimate_tau),
         accel_feedforward=m.read("accel_feedforward", _boolean, d.accel_feedforward),
         lead_time=m.read("lead_time", _num(ge=0, le=1, unit="s"), d.lead_time),

@@ -16,6 +16,7 @@ Frames:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -100,6 +101,9 @@ class Formation:
     course_trust_speed: float = 1.0
     #: ... and frozen below this one (hysteresis), m/s.
     course_freeze_speed: float = 0.5
+    #: The formation's frame turns with the leader's course at most this fast, rad/s
+    #: (a hand-flown leader can reverse at once; slots s m out then jump 2 s).
+    course_max_rate: float = math.radians(45.0)
     #: Time constant of the course-rate and acceleration estimates, s.
     estimate_tau: float = 0.15
     #: Send the slot's acceleration as SET_POSITION_TARGET acceleration

@@ -13,6 +13,7 @@ from gcs.formation import Followers, FormationInputError, LawState, Leader
 from mission.model import Formation, Gains
 
 P = Formation()
+FREE = replace(P, course_max_rate=100.0)  # the paper's law: the course followed at once
 SLOTS = np.array([[-1.0, -1.0, 0.0], [-2.0, -2.0, 0.0], [-1.0, 1.0, 0.0], [-2.0, 2.0, 0.0]])
 
 
@@ -31,7 +32,7 @@ def followers(pos, vel=None, slots=SLOTS, fresh=True):
     return Followers(pos, vel, slots, np.full(n, fresh))
 
 
-def run_steady_turn(speed, radius, seconds=20.0, rate_hz=20.0, params=P):
+def run_steady_turn(speed, radius, seconds=20.0, rate_hz=20.0, params=FREE):
     """A leader on a right turn (clockwise seen from above); followers kept on their slots."""
     omega = speed / radius
     state = LawState()
@@ -214,6 +215,7 @@ def test_integrator_resets_when_a_follower_rejoins():
 
 
 def test_course_is_frozen_at_low_speed_with_hysteresis():
+    P = FREE
     lp = np.array([0.0, 0.0, -3.0])
     rng = np.random.default_rng(1)
     state = LawState()
@@ -321,3 +323,21 @@ def test_lead_time_predicts_everyone_so_a_steady_formation_is_unchanged():
     )
     assert np.all(still.vel[:, 0] > plain.vel[:, 0])
     assert np.allclose(still.slot_pos, on_slots(lp, 0.0))  # figures: against the slot now
+
+
+def test_the_formation_frame_turns_no_faster_than_its_limit():
+    """A hand-flown leader reversing at once swings the slots at course_max_rate, not at once."""
+    lp = np.array([0.0, 0.0, -3.0])
+    state = LawState()
+    cmd, state = law.step(
+        P, state, Leader(0.0, lp, np.array([3.0, 0.0, 0.0]), 0.0), followers(on_slots(lp, 0.0))
+    )
+    courses = []
+    for k in range(1, 120):
+        leader = Leader(0.05 * k, lp, np.array([-3.0, 0.1, 0.0]), 0.0)  # flying back now
+        cmd, state = law.step(P, state, leader, followers(on_slots(lp, cmd.course)))
+        courses.append(cmd.course)
+    steps = np.abs(np.diff(np.unwrap(courses)))
+    assert steps.max() <= P.course_max_rate * 0.05 + 1e-12
+    assert courses[-1] == pytest.approx(math.atan2(0.1, -3.0), abs=1e-9)  # got there
+    assert abs(cmd.course_rate) < 0.05  # and stopped turning

@@ -98,6 +98,12 @@ def parser() -> argparse.ArgumentParser:
         help="take vehicles, sysids, starts and flavours from a mission file",
     )
     p.add_argument(
+        "--sysids",
+        metavar="LIST",
+        help="with --mission: simulate only these vehicles (comma-separated sysids), e.g. "
+        "the followers of a leader that is real or replayed",
+    )
+    p.add_argument(
         "--estimate-delay",
         type=float,
         default=Options.estimate_delay,
@@ -139,6 +145,22 @@ def main(argv: list[str] | None = None) -> int:
             print(f"vehicle_sim: {err}", file=sys.stderr)
             return 2
         specs = mission_specs(mission, connect, args.flavour)
+        if args.sysids:
+            try:
+                wanted = {int(x) for x in args.sysids.split(",")}
+            except ValueError:
+                print(
+                    f"vehicle_sim: --sysids: not a list of integers: {args.sysids!r}",
+                    file=sys.stderr,
+                )
+                return 2
+            unknown = wanted - {s.sysid for s in specs}
+            if unknown:
+                print(
+                    f"vehicle_sim: --sysids: not in the mission: {sorted(unknown)}", file=sys.stderr
+                )
+                return 2
+            specs = [s for s in specs if s.sysid in wanted]
         reference = mission.reference or DEFAULT_REFERENCE
     else:
         if not args.sysid >= 1 or args.sysid + args.count - 1 > 254 or args.count < 1:
