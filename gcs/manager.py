@@ -270,6 +270,8 @@ class Manager:
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
             mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 2.0,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+            # PX4 streams it at 25 Hz by default; the GCS has what it sent (0: off)
+            mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 0.0,
         }
 
     # ---- helpers ---------------------------------------------------------------

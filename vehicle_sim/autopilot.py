@@ -382,17 +382,17 @@ class Autopilot:
         if not (use_pos or use_vel or use_acc) or not all(math.isfinite(x) for x in values):
             self.setpoints_rejected += 1
             return False
-        p = np.array(pos, dtype=float)
-        v = np.array(vel, dtype=float)
-        a = np.array(acc, dtype=float)
         if (
-            (use_pos and np.abs(p).max() > MAX_SETPOINT_DISTANCE)
-            or (use_vel and np.linalg.norm(v) > MAX_SETPOINT_SPEED)
-            or (use_acc and np.linalg.norm(a) > MAX_SETPOINT_ACCEL)
+            (use_pos and max(abs(x) for x in pos) > MAX_SETPOINT_DISTANCE)
+            or (use_vel and math.hypot(*vel) > MAX_SETPOINT_SPEED)
+            or (use_acc and math.hypot(*acc) > MAX_SETPOINT_ACCEL)
             or (use_rate and abs(yaw_rate) > MAX_SETPOINT_YAW_RATE)
         ):
             self.setpoints_rejected += 1
             return False
+        p = np.array(pos, dtype=float)
+        v = np.array(vel, dtype=float)
+        a = np.array(acc, dtype=float)
         yaw_now = self.yaw
         body = frame in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED)
         if body:
