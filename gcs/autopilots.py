@@ -134,6 +134,32 @@ def request_message(target: int, msg_id: int) -> Message:
     return command_long(target, mavlink.MAV_CMD_REQUEST_MESSAGE, msg_id)
 
 
+def _position_target(
+    target: int,
+    time_boot_ms: int,
+    mask: int,
+    pos: np.ndarray | None = None,
+    vel: np.ndarray | None = None,
+    acc: np.ndarray | None = None,
+    yaw: float = 0.0,
+    yaw_rate: float = 0.0,
+) -> Message:
+    """SET_POSITION_TARGET_LOCAL_NED in the vehicle's local NED frame; absent fields are 0."""
+    zero = (0.0, 0.0, 0.0)
+    return mavlink.MAVLink_set_position_target_local_ned_message(
+        time_boot_ms,
+        target,
+        mavlink.MAV_COMP_ID_AUTOPILOT1,
+        mavlink.MAV_FRAME_LOCAL_NED,
+        mask,
+        *(zero if pos is None else (float(x) for x in pos)),
+        *(zero if vel is None else (float(x) for x in vel)),
+        *(zero if acc is None else (float(x) for x in acc)),
+        yaw,
+        yaw_rate,
+    )
+
+
 def velocity_setpoint(
     target: int,
     time_boot_ms: int,
@@ -147,33 +173,13 @@ def velocity_setpoint(
     ``yaw`` (rad) when given; else with ``hold_yaw`` a zero yaw rate (keep the
     heading), else neither (ArduCopter then faces the direction of travel).
     """
-    mask = IGNORE_POS
-    if acc is None:
-        mask |= IGNORE_ACC
-        acc = np.zeros(3)
+    mask = IGNORE_POS | (IGNORE_ACC if acc is None else 0)
     if yaw is not None and math.isfinite(yaw):
-        mask |= IGNORE_YAW_RATE
-        yaw_value, rate = yaw, 0.0
-    elif hold_yaw:
-        mask |= IGNORE_YAW
-        yaw_value, rate = 0.0, 0.0
-    else:
-        mask |= IGNORE_YAW | IGNORE_YAW_RATE
-        yaw_value, rate = 0.0, 0.0
-    return mavlink.MAVLink_set_position_target_local_ned_message(
-        time_boot_ms,
-        target,
-        mavlink.MAV_COMP_ID_AUTOPILOT1,
-        mavlink.MAV_FRAME_LOCAL_NED,
-        mask,
-        0.0,
-        0.0,
-        0.0,
-        *(float(x) for x in vel),
-        *(float(x) for x in acc),
-        yaw_value,
-        rate,
-    )
+        return _position_target(
+            target, time_boot_ms, mask | IGNORE_YAW_RATE, vel=vel, acc=acc, yaw=yaw
+        )
+    mask |= IGNORE_YAW if hold_yaw else IGNORE_YAW | IGNORE_YAW_RATE
+    return _position_target(target, time_boot_ms, mask, vel=vel, acc=acc)
 
 
 def trajectory_setpoint(
@@ -181,39 +187,13 @@ def trajectory_setpoint(
 ) -> Message:
     """SET_POSITION_TARGET_LOCAL_NED with position (local NED, m), velocity and acceleration
     feedforward; yaw bits ignored (ArduCopter faces the direction of travel)."""
-    return mavlink.MAVLink_set_position_target_local_ned_message(
-        time_boot_ms,
-        target,
-        mavlink.MAV_COMP_ID_AUTOPILOT1,
-        mavlink.MAV_FRAME_LOCAL_NED,
-        IGNORE_YAW | IGNORE_YAW_RATE,
-        *(float(x) for x in pos),
-        *(float(x) for x in vel),
-        *(float(x) for x in acc),
-        0.0,
-        0.0,
-    )
+    mask = IGNORE_YAW | IGNORE_YAW_RATE
+    return _position_target(target, time_boot_ms, mask, pos=pos, vel=vel, acc=acc)
 
 
 def position_setpoint(target: int, time_boot_ms: int, pos: np.ndarray) -> Message:
     """SET_POSITION_TARGET_LOCAL_NED with a position (the vehicle's local NED, m), yaw held."""
-    mask = IGNORE_VEL | IGNORE_ACC | IGNORE_YAW
-    return mavlink.MAVLink_set_position_target_local_ned_message(
-        time_boot_ms,
-        target,
-        mavlink.MAV_COMP_ID_AUTOPILOT1,
-        mavlink.MAV_FRAME_LOCAL_NED,
-        mask,
-        *(float(x) for x in pos),
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-    )
+    return _position_target(target, time_boot_ms, IGNORE_VEL | IGNORE_ACC | IGNORE_YAW, pos=pos)
 
 
 def heartbeat() -> Message:

@@ -122,19 +122,13 @@ class _Pin:
     last: float
 
 
-class UdpInLink(Link, asyncio.DatagramProtocol):
-    """Listens on HOST:PORT; answers each sysid at its own learned address."""
+class _DatagramLink(Link, asyncio.DatagramProtocol):
+    """What both UDP links share: one socket, a per-datagram decoder, closing."""
 
     def __init__(self, connection: Connection, on_message: OnMessage) -> None:
         super().__init__(connection, on_message)
         self._decoder = FrameDecoder(counters=self.stats.rx)
-        self._pins: dict[int, _Pin] = {}
-        self._warned: set[int] = set()
         self.transport: asyncio.DatagramTransport | None = None
-
-    async def open(self) -> None:
-        loop = asyncio.get_running_loop()
-        await loop.create_datagram_endpoint(lambda: self, local_addr=self.connection.address)
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -145,7 +139,24 @@ class UdpInLink(Link, asyncio.DatagramProtocol):
         self.transport = transport  # type: ignore[assignment]
 
     def error_received(self, exc: Exception) -> None:
-        pass  # ICMP errors from vehicles that went away: they show as staleness
+        pass  # ICMP errors from peers that went away: they show as staleness
+
+    def close(self) -> None:
+        if self.transport is not None:
+            self.transport.close()
+
+
+class UdpInLink(_DatagramLink):
+    """Listens on HOST:PORT; answers each sysid at its own learned address."""
+
+    def __init__(self, connection: Connection, on_message: OnMessage) -> None:
+        super().__init__(connection, on_message)
+        self._pins: dict[int, _Pin] = {}
+        self._warned: set[int] = set()
+
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        await loop.create_datagram_endpoint(lambda: self, local_addr=self.connection.address)
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         addr = addr[:2]
@@ -192,12 +203,8 @@ class UdpInLink(Link, asyncio.DatagramProtocol):
         self._count_sent(frame)
         return True
 
-    def close(self) -> None:
-        if self.transport is not None:
-            self.transport.close()
 
-
-class UdpOutLink(Link, asyncio.DatagramProtocol):
+class UdpOutLink(_DatagramLink):
     """Sends everything to HOST:PORT and listens for the answers on its own socket.
 
     The host is resolved once, when the link opens (never a name lookup per
@@ -208,8 +215,6 @@ class UdpOutLink(Link, asyncio.DatagramProtocol):
 
     def __init__(self, connection: Connection, on_message: OnMessage) -> None:
         super().__init__(connection, on_message)
-        self._decoder = FrameDecoder(counters=self.stats.rx)
-        self.transport: asyncio.DatagramTransport | None = None
         self.target: tuple[str, int] | None = None  # resolved (address, port)
 
     async def open(self) -> None:
@@ -225,17 +230,6 @@ class UdpOutLink(Link, asyncio.DatagramProtocol):
             local = ("127.0.0.1" if loopback else "0.0.0.0", 0)
         await loop.create_datagram_endpoint(lambda: self, local_addr=local, family=family)
 
-    @property
-    def local_address(self) -> tuple[str, int]:
-        assert self.transport is not None
-        return self.transport.get_extra_info("sockname")[:2]
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self.transport = transport  # type: ignore[assignment]
-
-    def error_received(self, exc: Exception) -> None:
-        pass
-
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         self._deliver(self._decoder, data, lambda sysid: True)
 
@@ -246,10 +240,6 @@ class UdpOutLink(Link, asyncio.DatagramProtocol):
         self.transport.sendto(frame, self.target)
         self._count_sent(frame)
         return True
-
-    def close(self) -> None:
-        if self.transport is not None:
-            self.transport.close()
 
 
 class TcpLink(Link):

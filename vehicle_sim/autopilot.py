@@ -212,6 +212,31 @@ class Autopilot:
         """Switch flight mode; returns a MAV_RESULT."""
         raise NotImplementedError
 
+    #: The flavour's landing mode, the mode a takeoff runs in, and the mode that flies
+    #: setpoints; whether entering that mode keeps the setpoints already streamed (PX4
+    #: OFFBOARD) or starts from a hold where it is (ArduCopter GUIDED).
+    land_mode = -1
+    takeoff_mode = -1
+    setpoint_mode = -1
+    keeps_setpoints_on_entry = False
+
+    def _enter(self, t: float, custom_mode: int) -> None:
+        """Switch to a mode already accepted: landing, takeoff and hold follow from it."""
+        old = self.mode
+        self.mode = custom_mode
+        f = self.flight
+        if custom_mode == self.land_mode:
+            if self.armed and not self.landed:
+                self.start_land(t)
+        else:
+            f.landing = False
+        if custom_mode != self.takeoff_mode:
+            f.taking_off = False
+        if custom_mode == self.setpoint_mode and self.keeps_setpoints_on_entry:
+            self.v.mode[self.i] |= C.RESET_REF
+        elif old != custom_mode:
+            self.hold_here()
+
     def heartbeat_base_mode(self) -> int:
         raise NotImplementedError
 
@@ -602,6 +627,8 @@ class ArduCopter(Autopilot):
         17: "hold",
     }
     _NEEDS_POSITION = (4, 5, 16, 17)
+    land_mode = LAND
+    takeoff_mode = setpoint_mode = GUIDED  # NAV_TAKEOFF climbs in GUIDED
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -652,20 +679,6 @@ class ArduCopter(Autopilot):
             return FAILED
         self._enter(t, custom_mode)
         return ACCEPTED
-
-    def _enter(self, t: float, custom_mode: int) -> None:
-        old = self.mode
-        self.mode = custom_mode
-        f = self.flight
-        if custom_mode == self.LAND:
-            if self.armed and not self.landed:
-                self.start_land(t)
-        else:
-            f.landing = False
-        if custom_mode != old and custom_mode != self.GUIDED:
-            f.taking_off = False
-        if old != custom_mode:
-            self.hold_here()
 
     def update(self, t: float, dt: float) -> None:
         if not self._override_done and t >= self.options.mode_override_time:
@@ -770,6 +783,10 @@ class PX4(Autopilot):
         OFFBOARD: "guided",
     }
     _NEEDS_POSITION = (POSCTL, AUTO_LOITER, AUTO_TAKEOFF, AUTO_LAND, OFFBOARD)
+    land_mode = AUTO_LAND
+    takeoff_mode = AUTO_TAKEOFF
+    setpoint_mode = OFFBOARD
+    keeps_setpoints_on_entry = True
 
     def default_control_params(self) -> ControlParams:
         # offboard velocity setpoints go straight into the velocity loop
@@ -829,22 +846,6 @@ class PX4(Autopilot):
             return self.takeoff(t, self.params["MIS_TAKEOFF_ALT"].value)
         self._enter(t, custom_mode)
         return ACCEPTED
-
-    def _enter(self, t: float, custom_mode: int) -> None:
-        old = self.mode
-        self.mode = custom_mode
-        f = self.flight
-        if custom_mode == self.AUTO_LAND:
-            if self.armed and not self.landed:
-                self.start_land(t)
-        else:
-            f.landing = False
-        if custom_mode != self.AUTO_TAKEOFF:
-            f.taking_off = False
-        if old != custom_mode and custom_mode != self.OFFBOARD:
-            self.hold_here()
-        if custom_mode == self.OFFBOARD:
-            self.v.mode[self.i] |= C.RESET_REF
 
     def takeoff(self, t: float, altitude: float) -> int:
         result = super().takeoff(t, altitude)
