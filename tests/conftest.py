@@ -239,3 +239,26 @@ class SimProcess:
             self.proc.kill()
             out, err = self.proc.communicate()
         return self.proc.returncode, "".join(self.output) + self._buffer.decode() + out, err
+
+
+# ---- the public tlogs -----------------------------------------------------------------------
+def find_shared_tlogs() -> Path | None:
+    """The folder of public tlogs the tests read (never copied into the project):
+    $FORMATION_GCS_TLOGS, else ``../shared/tlogs`` beside this checkout, else the
+    workplace's ``/work/shared/tlogs`` (a clean clone elsewhere still finds it)."""
+    for candidate in (
+        os.environ.get("FORMATION_GCS_TLOGS"),
+        ROOT.parent / "shared" / "tlogs",
+        Path("/work/shared/tlogs"),
+    ):
+        if candidate and (Path(candidate) / "README.md").is_file():
+            return Path(candidate)
+    return None
+
+
+SHARED_TLOGS = find_shared_tlogs()
+#: Mark for tests that need the public tlogs; they skip, saying why, where there are none.
+needs_tlogs = pytest.mark.skipif(
+    SHARED_TLOGS is None,
+    reason="the public tlogs (../shared/tlogs or $FORMATION_GCS_TLOGS) are not on this machine",
+)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SHARED_TLOGS, needs_tlogs
 from pymavlink import mavutil
 
 from gcs.recorder import Recorder
@@ -25,8 +26,8 @@ GOLDEN = DATA / "short_flight.replay.tlog"
 SHORT_YAML = DATA / "short_flight.yaml"
 SHORT_MISSION = load_mission(SHORT_YAML)
 PAPER = load_mission(ROOT / "mission" / "paper_table3.yaml")
-TLOGS = ROOT.parent / "shared" / "tlogs"
-PUBLIC = sorted(TLOGS.glob("*.tlog"))
+TLOGS = SHARED_TLOGS or Path("/nonexistent")
+PUBLIC = sorted(TLOGS.glob("*.tlog")) or [pytest.param(None, marks=needs_tlogs)]
 
 
 def setpoints(path, src=255):
@@ -85,6 +86,7 @@ def test_replay_cli_writes_the_commands_and_reports(tmp_path):
     assert out.read_bytes() == GOLDEN.read_bytes()
 
 
+@needs_tlogs
 def test_a_log_without_some_mission_vehicles_runs_to_the_end_and_names_them():
     log = TLOGS / "arducopter-sitl-baseline_wlichon.tlog"
     summary, report = replay_offline(log, PAPER)
@@ -94,7 +96,7 @@ def test_a_log_without_some_mission_vehicles_runs_to_the_end_and_names_them():
     assert summary["vehicles"]["leader"]["flavour"] == "ardupilot"
 
 
-@pytest.mark.parametrize("log", PUBLIC, ids=lambda p: p.name.split("_")[0])
+@pytest.mark.parametrize("log", PUBLIC, ids=lambda p: p.name.split("_")[0] if p else "none")
 def test_public_logs_replay_offline_with_every_odd_packet_counted(log):
     summary, report = replay_offline(log, PAPER)
     counts = summary["links"]["tlog"]
@@ -276,6 +278,10 @@ def test_udp_replay_keeps_the_recorded_pace_and_one_socket_per_sysid():
 
 def test_vehicle_sysids_leave_out_ground_stations():
     assert vehicle_sysids(SHORT) == [1, 2, 3]
+
+
+@needs_tlogs
+def test_vehicle_sysids_of_a_real_log():
     assert vehicle_sysids(TLOGS / "arducopter-real-flight_dronekit.tlog") == [1, 51]
 
 

@@ -13,6 +13,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from conftest import SHARED_TLOGS, needs_tlogs
 
 from gcs.replay import read_tlog
 from mission import geo
@@ -24,7 +25,7 @@ from mission.wire import FrameDecoder
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "mission" / "paper_table3.yaml"
-REAL = ROOT.parent / "shared" / "tlogs" / "arducopter-real-flight_dronekit.tlog"
+REAL = (SHARED_TLOGS or Path("/nonexistent")) / "arducopter-real-flight_dronekit.tlog"
 SPEEDUP = 10
 
 
@@ -111,6 +112,7 @@ def real_flight_origin() -> geo.Geodetic:
     return geo.Geodetic(float(lat), float(lon), float(alt))
 
 
+@needs_tlogs
 def test_a_real_arducopter_flight_as_the_leader_of_simulated_followers(tmp_path):
     """A hand-flown real quad (up to 8 m/s, LOCAL_POSITION_NED at ~3 Hz, MAVLink 1, bad CRCs,
     no GPS_GLOBAL_ORIGIN: its origin comes from the mission) leads four followers placed
