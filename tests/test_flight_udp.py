@@ -58,8 +58,9 @@ def test_paper_formation_over_udp(tmp_path, flavour):
     # The offline runner flies the same code in one process. Over UDP each message
     # lands up to a 10 ms simulation frame or two later or earlier relative to the
     # others (scheduling jitter x speedup, more on a loaded machine), which moves
-    # the figures by this much: every phase's RMS within 0.03 m, its peak within
-    # 0.1 m, the minimum separation within 0.1 m; time to form within 1 s, because
+    # the figures by this much: every phase's RMS within 0.03 m; its peak (one sample,
+    # moved by a single late message) within 0.15 m; the minimum separation within
+    # 0.1 m; time to form within 1 s, because
     # it is counted from the instant the GCS sees the last vehicle at altitude,
     # and the climb's last centimetres are slow.
     offline = fly_offline(load_mission(PAPER), flavour=flavour).summary["formation"]
@@ -73,7 +74,7 @@ def test_paper_formation_over_udp(tmp_path, flavour):
         assert a["label"] == b["label"]
         if a["rms"] is not None and b["rms"] is not None:
             assert a["rms"] == pytest.approx(b["rms"], abs=0.03), a["label"]
-            assert a["peak"] == pytest.approx(b["peak"], abs=0.1), a["label"]
+            assert a["peak"] == pytest.approx(b["peak"], abs=0.15), a["label"]
     sep = f["min_separation"]["distance"]
     assert sep == pytest.approx(offline["min_separation"]["distance"], abs=0.1)
 

@@ -288,3 +288,49 @@ def test_vehicle_sysids_of_a_real_log():
 def test_udp_replay_refuses_a_listening_target():
     with pytest.raises(ValueError, match="udpout"):
         asyncio.run(replay_udp(SHORT, "udpin:127.0.0.1:14550"))
+
+
+@pytest.mark.parametrize("log", PUBLIC, ids=lambda p: p.name.split("_")[0] if p else "none")
+def test_public_logs_replayed_over_udp_to_a_live_gcs_are_counted(log):
+    """Each public log's vehicle side (its first 120 s), played at 30x to a live GCS on the
+    paper's mission:
+    nothing raises, and its odd packets show in the GCS's summary."""
+
+    from gcs.station import run_live
+    from mission.fly import free_udp_port
+
+    port = free_udp_port()
+    speed = 30.0
+
+    async def both():
+        stop = asyncio.Event()
+        gcs = asyncio.create_task(
+            run_live(
+                PAPER, links=[f"udpin:127.0.0.1:{port}"], speedup=speed, stop=stop, status=None
+            )
+        )
+        await asyncio.sleep(0.3)
+        stats, _ = await replay_udp(log, f"udpout:127.0.0.1:{port}", speed=speed, end=120.0)
+        stop.set()
+        return await gcs, stats
+
+    summary, stats = asyncio.run(both())
+    assert sum(stats.sent.values()) > 1000
+    link = summary["links"][f"udpin:127.0.0.1:{port}"]
+    leader = summary["vehicles"]["leader"]
+    assert link["packets"] > 1000 and leader["flavour"] in ("ardupilot", "other")
+    name = log.name
+    if "dronekit" in name:
+        assert link["mavlink1"] == link["packets"]  # a MAVLink 1 vehicle
+        assert summary["strangers"].get("51", summary["strangers"].get(51, 0)) > 100  # its radio
+    if "badcrc" in name:
+        assert link["bad_crc"] > 100  # the companion computer's untrimmed payloads
+        assert summary["other_components"]
+    if "spoofed" in name:
+        assert leader["suspect_heartbeats"] > 1000 and 0 < link["mavlink1"] < link["packets"]
+    # the mission's followers never come: the GCS waits and, past its connect timeout,
+    # says whom it missed; stopped before that, it shuts down cleanly
+    if summary["phase"] == "failed":
+        assert "follower1 (sysid 2)" in summary["end_reason"]
+    else:
+        assert (summary["phase"], summary["end_reason"]) == ("done", "shutdown")
