@@ -262,3 +262,27 @@ needs_tlogs = pytest.mark.skipif(
     SHARED_TLOGS is None,
     reason="the public tlogs (../shared/tlogs or $FORMATION_GCS_TLOGS) are not on this machine",
 )
+
+
+# ---- the paper's figures ----------------------------------------------------------------------
+PAPER_STRAIGHT = ("uniform", "accelerate forward", "decelerate", "hold")
+
+
+def assert_paper_figures(f: dict) -> None:
+    """The issue's figures for paper_table3.yaml, on a GCS summary's ``formation`` figures:
+    formed within 0.3 m by 7 s and kept there, RMS <= 0.1 m on the straight legs and
+    <= 0.3 m in the turn, never two vehicles within 0.5 m, and paper Fig. 11 in the right
+    turn: the left (outer) followers faster than the leader, the right (inner) slower."""
+    assert f["time_to_form"] is not None and f["time_to_form"] <= 7.0
+    assert f["max_error_kept"] <= 0.3
+    for p in f["phases"]:
+        if p["label"] in PAPER_STRAIGHT:
+            assert p["rms"] <= 0.1, p
+        elif p["label"] == "turn":
+            assert p["rms"] <= 0.3, p
+    assert f["min_separation"]["distance"] >= 0.5
+    turn = next(p for p in f["phases"] if p["label"] == "turn")["mean_speed"]
+    outer = [turn["follower1"], turn["follower2"]]  # slots right < 0
+    inner = [turn["follower3"], turn["follower4"]]  # slots right > 0
+    assert min(outer) > turn["leader"] > max(inner)
+    assert turn["follower2"] > turn["follower1"] and turn["follower4"] < turn["follower3"]

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import assert_paper_figures
 
 from mission.loader import load_mission
 from mission.run import fly_offline
@@ -21,7 +22,6 @@ from mission.run import fly_offline
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = str(ROOT / "mission" / "paper_table3.yaml")
 SPEEDUP = 8
-STRAIGHT = ("uniform", "accelerate forward", "decelerate", "hold")
 
 
 def fly(tmp_path, *args, timeout=120):
@@ -40,18 +40,7 @@ def test_paper_formation_over_udp(tmp_path, flavour):
     summary, _ = fly(tmp_path, "--flavour", flavour, "--tlog", str(tmp_path / "gcs.tlog"))
     assert summary["phase"] == "done"
     f = summary["formation"]
-    # every follower within 0.3 m of its slot and staying there by 7 s (paper: about 7 s)
-    assert f["time_to_form"] <= 7.0
-    assert f["max_error_kept"] <= 0.3
-    for p in f["phases"]:
-        if p["label"] in STRAIGHT:
-            assert p["rms"] <= 0.1, p
-        elif p["label"] == "turn":
-            assert p["rms"] <= 0.3, p
-    assert f["min_separation"]["distance"] >= 0.5
-    turn = next(p for p in f["phases"] if p["label"] == "turn")["mean_speed"]
-    assert min(turn["follower1"], turn["follower2"]) > turn["leader"]  # outer: faster
-    assert max(turn["follower3"], turn["follower4"]) < turn["leader"]  # inner: slower
+    assert_paper_figures(f)
     link = next(iter(summary["links"].values()))
     assert link["dropped"] == 0 and link["packets"] > 10_000
     assert (tmp_path / "gcs.tlog").stat().st_size > 100_000

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import assert_paper_figures
 
 from mission.loader import load_mission
 from mission.model import Segment
@@ -19,7 +20,6 @@ from vehicle_sim.autopilot import Options
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = load_mission(ROOT / "mission" / "paper_table3.yaml")
-STRAIGHT = ("uniform", "accelerate forward", "decelerate", "hold")
 GUIDED = {"ardupilot": 4, "px4": 6 << 16}
 HOLD = {"ardupilot": 5, "px4": (4 << 16) | (3 << 24)}
 
@@ -72,21 +72,7 @@ class Recorder:
 def test_paper_formation_figures_in_process(flavour):
     result = fly_offline(PAPER, flavour=flavour)
     assert result.summary["phase"] == "done"
-    f = result.summary["formation"]
-    assert f["time_to_form"] is not None and f["time_to_form"] <= 7.0
-    assert f["max_error_kept"] <= 0.3  # within 0.3 m and staying there
-    for p in f["phases"]:
-        if p["label"] in STRAIGHT:
-            assert p["rms"] <= 0.1, p
-        elif p["label"] == "turn":
-            assert p["rms"] <= 0.3, p
-    assert f["min_separation"]["distance"] >= 0.5
-    # Fig. 11: in the right turn the left (outer) followers are faster than the leader
-    turn = next(p for p in f["phases"] if p["label"] == "turn")["mean_speed"]
-    outer = [turn["follower1"], turn["follower2"]]  # slots right < 0
-    inner = [turn["follower3"], turn["follower4"]]  # slots right > 0
-    assert min(outer) > turn["leader"] > max(inner)
-    assert turn["follower2"] > turn["follower1"] and turn["follower4"] < turn["follower3"]
+    assert_paper_figures(result.summary["formation"])
 
 
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
