@@ -1,4 +1,4 @@
-"""Real-time factor of the offline runner (mission.run.fly_offline) on the paper's mission.
+"""Real-time factor of the offline runner (flights.run.fly_offline) on the paper's mission.
 
 Prints the flight seconds flown per wall second for the whole pipeline in one
 process (physics, inner loops, autopilots, MAVLink endpoints, encode/decode
@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from mission.loader import load_mission
-from mission.run import fly_offline
+from flights.run import fly_offline
 from vehicle_sim.vehicles import Vehicles
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -2,7 +2,7 @@
 
 ``GroundStation`` is the core: decoded messages in, encoded MAVLink 2 frames
 out (from the GCS's sysid, component 190), everything in and out recorded to
-the tlog. It is what the live runner, the offline runner (mission/run.py)
+the tlog. It is what the live runner, the offline runner (flights/run.py)
 and offline replay (gcs/replay.py) all drive, each with its own clock.
 
 ``run_live`` opens the links, feeds the core on the wall clock x speedup,

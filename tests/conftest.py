@@ -161,8 +161,8 @@ def flavour(request: pytest.FixtureRequest) -> str:
 
 def start_sim(*args: str) -> subprocess.Popen[str]:
     """``python -m vehicle_sim ARGS`` as a subprocess (text stdout/stderr pipes) that gets
-    SIGTERM if the test process dies (mission.fly's parent-death hook): no orphans."""
-    from mission.fly import _die_with_parent
+    SIGTERM if the test process dies (flights.fly's parent-death hook): no orphans."""
+    from flights.fly import _die_with_parent
 
     return subprocess.Popen(
         [PYTHON, "-m", "vehicle_sim", *args],

@@ -1,6 +1,6 @@
 """The paper's formation flown live over loopback UDP: vehicles and GCS as separate processes.
 
-``python -m mission.fly`` (scripts/fly) starts ``python -m vehicle_sim`` and
+``python -m flights.fly`` (scripts/fly) starts ``python -m vehicle_sim`` and
 ``python -m gcs`` on a free UDP port at a speedup; the figures are read from
 the GCS's summary. Times are flight (simulated) seconds.
 """
@@ -17,7 +17,7 @@ import pytest
 from conftest import assert_paper_figures
 
 from mission.loader import load_mission
-from mission.run import fly_offline
+from flights.run import fly_offline
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = str(ROOT / "mission" / "paper_table3.yaml")
@@ -27,7 +27,7 @@ SPEEDUP = 8
 def fly(tmp_path, *args, timeout=120):
     summary = tmp_path / "summary.json"
     proc = subprocess.run(
-        [sys.executable, "-m", "mission.fly", PAPER, "--speedup", str(SPEEDUP), "--quiet",
+        [sys.executable, "-m", "flights.fly", PAPER, "--speedup", str(SPEEDUP), "--quiet",
          "--summary", str(summary), *args],
         cwd=ROOT, capture_output=True, text=True, timeout=timeout,
     )  # fmt: skip
@@ -94,7 +94,7 @@ def wait_for(predicate, timeout):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
 def test_fly_tears_down_both_processes(sig):
     proc = subprocess.Popen(
-        [sys.executable, "-m", "mission.fly", PAPER, "--speedup", "4", "--quiet"],
+        [sys.executable, "-m", "flights.fly", PAPER, "--speedup", "4", "--quiet"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     assert wait_for(lambda: len(children(proc.pid)) == 2, 20)

@@ -1,4 +1,4 @@
-"""The formation manager against simulated vehicles, in process (mission.run.fly_offline).
+"""The formation manager against simulated vehicles, in process (flights.run.fly_offline).
 
 The same code paths as a live flight (encoded MAVLink both ways), on a
 simulated clock: sequencing per flavour, the paper's figures, and the
@@ -15,7 +15,7 @@ from conftest import assert_paper_figures
 
 from mission.loader import load_mission
 from mission.model import Segment
-from mission.run import fly_offline
+from flights.run import fly_offline
 from vehicle_sim.autopilot import Options
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -297,7 +297,7 @@ def test_public_logs_replayed_over_udp_to_a_live_gcs_are_counted(log):
     nothing raises, and its odd packets show in the GCS's summary."""
 
     from gcs.station import run_live
-    from mission.fly import free_udp_port
+    from flights.fly import free_udp_port
 
     port = free_udp_port()
     speed = 30.0

@@ -17,10 +17,10 @@ from conftest import SHARED_TLOGS, needs_tlogs
 
 from gcs.replay import read_tlog
 from mission import geo
-from mission.fly import _die_with_parent, free_udp_port
+from flights.fly import _die_with_parent, free_udp_port
 from mission.loader import load_mission
 from mission.model import Segment
-from mission.run import fly_offline
+from flights.run import fly_offline
 from mission.wire import FrameDecoder
 
 ROOT = Path(__file__).resolve().parent.parent

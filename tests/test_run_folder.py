@@ -15,7 +15,7 @@ from gcs.replay import read_tlog
 from mission import geo
 from mission.loader import load_mission
 from mission.model import DEFAULT_REFERENCE
-from mission.report import PLOTS
+from flights.report import PLOTS
 from mission.wire import FrameDecoder
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -34,14 +34,14 @@ def run(*args, timeout=180):
 @pytest.fixture(scope="module")
 def offline_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("offline")
-    proc = run("-m", "mission.run", str(SHORT), "--offline", "--out", str(out))
+    proc = run("-m", "flights.run", str(SHORT), "--offline", "--out", str(out))
     return out, proc
 
 
 @pytest.fixture(scope="module")
 def udp_run(tmp_path_factory):
     runs = tmp_path_factory.mktemp("runs")
-    proc = run("-m", "mission.demo", "--mission", str(SHORT), "--speedup", "8", "--runs", str(runs))
+    proc = run("-m", "flights.demo", "--mission", str(SHORT), "--speedup", "8", "--runs", str(runs))
     return (runs / "latest").resolve(), proc
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from gcs.replay import replay_offline
 from mission.loader import load_mission
-from mission.run import fly_offline
+from flights.run import fly_offline
 from vehicle_sim.autopilot import Options
 
 HERE = Path(__file__).resolve().parent

@@ -1,6 +1,6 @@
 """Fly a mission live: its simulated vehicles and the ground station, as two processes on UDP.
 
-``python -m mission.fly MISSION [--speedup K] [--flavour F] [--tlog PATH] [--summary PATH]``
+``python -m flights.fly MISSION [--speedup K] [--flavour F] [--tlog PATH] [--summary PATH]``
 (also ``scripts/fly``) starts ``python -m vehicle_sim --mission MISSION`` and
 ``python -m gcs MISSION`` on a free loopback UDP port, both at the same
 speedup, and waits for the GCS to finish. Ctrl-C, SIGTERM or the GCS ending
@@ -114,7 +114,7 @@ def fly(
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m mission.fly", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m flights.fly", description=__doc__.split("\n\n")[0])
     p.add_argument("mission")
     p.add_argument("--speedup", type=float, default=1.0, help="vehicles' and GCS's clock speed")
     p.add_argument(

@@ -1,11 +1,11 @@
 """The demo: the paper's five-quadrotor formation flown live, and its report.
 
-``python -m mission.demo`` (what ``scripts/demo`` runs) flies
+``python -m flights.demo`` (what ``scripts/demo`` runs) flies
 ``mission/paper_table3.yaml`` for real: the simulated vehicles and the GCS as
 two processes on loopback UDP, at ``--speedup`` (default 2, about 40 s of
 wall time for the whole profile), showing one progress line a second. It
 writes ``runs/<timestamp>/`` (and points ``runs/latest`` at it): gcs.tlog,
-telemetry.csv, metrics.json, the plots and report.md (mission/report.py),
+telemetry.csv, metrics.json, the plots and report.md (flights/report.py),
 with the single-vehicle flight for Fig. 7 in ``single_vehicle/``. It ends by
 printing the "paper vs. this run" table and the report's path, and exits
 non-zero if the formation did not form.
@@ -19,9 +19,9 @@ import sys
 import time
 from pathlib import Path
 
-from mission.fly import fly
+from flights.fly import fly
 from mission.loader import load_mission
-from mission.run import ROOT, complete_run_folder, print_table
+from flights.run import ROOT, complete_run_folder, print_table
 
 PAPER = ROOT / "mission" / "paper_table3.yaml"
 

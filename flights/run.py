@@ -4,10 +4,10 @@ The same physics, autopilot, endpoint, law and manager code as a live flight:
 the simulated vehicles and the ground station still exchange encoded MAVLink
 frames, through an in-process transport, on one simulated clock. Usage::
 
-    python -m mission.run MISSION --offline [--out DIR] [--flavour F]
+    python -m flights.run MISSION --offline [--out DIR] [--flavour F]
 
 With ``--out`` it writes the same run folder as ``scripts/demo`` (gcs.tlog,
-telemetry.csv, metrics.json, the plots, report.md; mission/report.py).
+telemetry.csv, metrics.json, the plots, report.md; flights/report.py).
 """
 
 from __future__ import annotations
@@ -125,7 +125,7 @@ SINGLE_VEHICLE = ROOT / "mission" / "single_vehicle.yaml"
 def complete_run_folder(run_dir: Path, summary: dict, mission: Mission, command: str) -> dict:
     """Add the single-vehicle flight (Fig. 7, flown offline), metrics.json, plots, report.md."""
     from mission.loader import load_mission
-    from mission.report import write_report
+    from flights.report import write_report
 
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     single = load_mission(SINGLE_VEHICLE)
@@ -137,7 +137,7 @@ def complete_run_folder(run_dir: Path, summary: dict, mission: Mission, command:
 
 def print_table(metrics: dict, out=sys.stdout) -> None:
     """The "paper vs. this run" table, as text."""
-    from mission.report import paper_table
+    from flights.report import paper_table
 
     rows = [("figure", "paper", "this run"), *paper_table(metrics)]
     widths = [max(len(r[k]) for r in rows) for k in range(3)]
@@ -148,7 +148,7 @@ def print_table(metrics: dict, out=sys.stdout) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m mission.run", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m flights.run", description=__doc__.split("\n\n")[0])
     p.add_argument("mission")
     p.add_argument("--offline", action="store_true", required=True, help="fly in one process")
     p.add_argument("--flavour", choices=["ardupilot", "px4"], default=None)
@@ -178,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{result.sim_time / wall:.0f}x real time"
     )
     if out is not None:
-        command = "python -m mission.run " + " ".join(argv if argv is not None else sys.argv[1:])
+        command = "python -m flights.run " + " ".join(argv if argv is not None else sys.argv[1:])
         metrics = complete_run_folder(out, result.summary, mission, command)
         print_table(metrics)
         print(f"report: {out / 'report.md'}")

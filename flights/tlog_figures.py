@@ -1,0 +1,344 @@
+"""Formation figures recomputed from a tlog's telemetry alone, independently of the GCS.
+
+The ground station computes its own figures from its own picture of the
+vehicles (gcs/metrics.py). This module is the referee: it reads the tlog
+with pymavlink's ``mavutil`` (not the project's reader), takes each mission
+vehicle's LOCAL_POSITION_NED and GPS_GLOBAL_ORIGIN, and works out from those
+only:
+
+* **sample instants**: each vehicle's ``time_boot_ms`` mapped onto the tlog's
+  clock by the lower envelope of (received − boot time) over a few seconds,
+  so datagrams that arrived late or bunched are put back where they were
+  taken (a vehicle clock that drifts, like a lockstep PX4 under load, is
+  followed too);
+* **the common frame**: every vehicle's local position plus its origin's
+  offset from the leader's origin, by ArduPilot's own flat-earth scaling
+  (``Location::get_distance_NE``: 1e-7° of latitude is 0.011131884502 m);
+* **the slots**: the leader's course from its own reported velocity (frozen
+  below the mission's ``course_freeze_speed``, trusted again above
+  ``course_trust_speed``; at the start, its heading), slot i at
+  p_L + R(ψ) s_i, slot down added to the leader's;
+* **the formation phase**: from the first velocity setpoint the GCS sent to a
+  follower to the end of the leader profile, cut into the profile's segments.
+
+Figures: time to form (every follower within ``tolerance`` of its slot and
+staying there ``hold`` s), RMS and peak error per segment once formed, the
+minimum distance between any two vehicles over the whole phase, and mean
+ground speeds per segment. Errors are 3-D distances to the slot point, m.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pymavlink import mavutil
+
+from mission.model import Mission
+from mission.profile import LeaderProfile
+
+#: ArduPilot's LOCATION_SCALING_FACTOR: metres per 1e-7 degree of latitude.
+_SCALE = 0.011131884502145034
+#: A follower is in its slot within this, m; formed once all stay in for HOLD s.
+TOLERANCE = 0.3
+HOLD = 3.0
+#: Grid the figures are sampled on, Hz.
+GRID_RATE = 50.0
+#: Window of the lower envelope that maps vehicle time onto the tlog clock, s.
+ENVELOPE_WINDOW = 4.0
+# SET_POSITION_TARGET_LOCAL_NED type_mask: position ignored, velocity used
+_IGNORE_POS = 0b111
+_IGNORE_VEL = 0b111 << 3
+
+
+class TlogFiguresError(ValueError):
+    """The tlog lacks what the figures need (a vehicle's positions or origin, the phase)."""
+
+
+@dataclass
+class Track:
+    """One vehicle's LOCAL_POSITION_NED samples: own frame, m and m/s; ``t`` on the tlog
+    clock (s since the tlog's first record), placed at the instant each was taken."""
+
+    sysid: int
+    t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    vel: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    origin: tuple[float, float, float] | None = None  # lat deg, lon deg, alt m
+    yaw: list[tuple[float, float]] = field(default_factory=list)  # (received t, rad)
+    #: Largest correction of a sample's instant over its arrival time, s.
+    max_delay: float = 0.0
+
+
+@dataclass
+class Tlog:
+    """What the figures need of a tlog."""
+
+    tracks: dict[int, Track]
+    #: Tlog time of the first velocity setpoint the GCS sent to a follower, s.
+    formation_start: float | None
+    t0: float  # Unix time of the first record, s
+
+
+def read_tlog(path: str | Path, sysids: list[int], followers: list[int], gcs_sysid: int = 255):
+    """The mission vehicles' tracks and the formation's start from a tlog (mavutil)."""
+    conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega", robust_parsing=True)
+    raw: dict[int, list[tuple[float, float, tuple, tuple]]] = {s: [] for s in sysids}
+    tracks = {s: Track(s) for s in sysids}
+    t0 = None
+    start = None
+    types = ["LOCAL_POSITION_NED", "GPS_GLOBAL_ORIGIN", "HOME_POSITION", "ATTITUDE",
+             "SET_POSITION_TARGET_LOCAL_NED"]  # fmt: skip
+    while True:
+        msg = conn.recv_match(type=types)
+        if msg is None:
+            break
+        stamp = msg._timestamp
+        if t0 is None:
+            t0 = stamp
+        src, comp = msg.get_srcSystem(), msg.get_srcComponent()
+        kind = msg.get_type()
+        if kind == "SET_POSITION_TARGET_LOCAL_NED":
+            velocity_only = (
+                msg.type_mask & _IGNORE_POS == _IGNORE_POS and not msg.type_mask & _IGNORE_VEL
+            )
+            if (
+                src == gcs_sysid
+                and start is None
+                and msg.target_system in followers
+                and velocity_only
+            ):
+                start = stamp - t0
+            continue
+        if src not in tracks or comp != 1:
+            continue
+        tr = tracks[src]
+        if kind == "LOCAL_POSITION_NED":
+            raw[src].append(
+                (stamp - t0, msg.time_boot_ms / 1000.0, (msg.x, msg.y, msg.z),
+                 (msg.vx, msg.vy, msg.vz))
+            )  # fmt: skip
+        elif kind == "GPS_GLOBAL_ORIGIN" and tr.origin is None:
+            tr.origin = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+        elif kind == "HOME_POSITION" and tr.origin is None:
+            # origin = home moved back by home's own local position
+            lat, lon = msg.latitude * 1e-7, msg.longitude * 1e-7
+            dlat = -msg.x / (_SCALE * 1e7)
+            dlon = -msg.y / (_SCALE * 1e7 * math.cos(math.radians(lat)))
+            tr.origin = (lat + dlat, lon + dlon, msg.altitude * 1e-3 + msg.z)
+        elif kind == "ATTITUDE":
+            tr.yaw.append((stamp - t0, msg.yaw))
+    for sysid, rows in raw.items():
+        _place_samples(tracks[sysid], rows)
+    return Tlog(tracks, start, t0 or 0.0)
+
+
+def _place_samples(tr: Track, rows: list) -> None:
+    """Samples in vehicle-time order, each at the instant it was taken on the tlog clock."""
+    if not rows:
+        return
+    recv = np.array([r[0] for r in rows])
+    boot = np.array([r[1] for r in rows])
+    pos = np.array([r[2] for r in rows], dtype=float)
+    vel = np.array([r[3] for r in rows], dtype=float)
+    # keep the newest run of boot time (after a reboot) and drop repeats
+    restart = np.flatnonzero(np.diff(boot) < -5.0)
+    first = restart[-1] + 1 if len(restart) else 0
+    recv, boot, pos, vel = recv[first:], boot[first:], pos[first:], vel[first:]
+    order = np.argsort(boot, kind="stable")
+    recv, boot, pos, vel = recv[order], boot[order], pos[order], vel[order]
+    keep = np.concatenate(([True], np.diff(boot) > 0))
+    recv, boot, pos, vel = recv[keep], boot[keep], pos[keep], vel[keep]
+    lag = recv - boot
+    envelope = np.empty_like(lag)
+    lo = 0
+    hi = 0
+    n = len(boot)
+    # centred moving minimum over ENVELOPE_WINDOW of vehicle time
+    half = ENVELOPE_WINDOW / 2.0
+    from collections import deque
+
+    window: deque[int] = deque()
+    for k in range(n):
+        while hi < n and boot[hi] <= boot[k] + half:
+            while window and lag[window[-1]] >= lag[hi]:
+                window.pop()
+            window.append(hi)
+            hi += 1
+        while boot[lo] < boot[k] - half:
+            lo += 1
+        while window[0] < lo:
+            window.popleft()
+        envelope[k] = lag[window[0]]
+    tr.t = boot + envelope
+    tr.pos, tr.vel = pos, vel
+    tr.max_delay = float(np.max(recv - tr.t))
+
+
+def _offset(reference: tuple[float, float, float], origin: tuple[float, float, float]):
+    """NED offset of ``origin`` from ``reference`` (ArduPilot's flat-earth scaling), m."""
+    dn = (origin[0] - reference[0]) * 1e7 * _SCALE
+    de = (origin[1] - reference[1]) * 1e7 * _SCALE * math.cos(math.radians(reference[0]))
+    return np.array([dn, de, reference[2] - origin[2]])
+
+
+def _interp(t: np.ndarray, tr: Track, values: np.ndarray) -> np.ndarray:
+    out = np.empty((len(t), values.shape[1]))
+    for k in range(values.shape[1]):
+        out[:, k] = np.interp(t, tr.t, values[:, k], left=math.nan, right=math.nan)
+    return out
+
+
+def figures(
+    path: str | Path,
+    mission: Mission,
+    *,
+    tolerance: float = TOLERANCE,
+    hold: float = HOLD,
+    gcs_sysid: int | None = None,
+) -> dict:
+    """The formation figures of a scripted-leader flight, from its tlog alone (see module doc).
+
+    Returns ``time_to_form`` (s after the formation phase starts, None if never),
+    ``phases`` (label, start, end, rms, peak, rms_all, peak_all, mean_speed),
+    ``min_separation`` (distance, t, between), ``max_error_kept`` and
+    ``followers`` (rms, peak once formed). Raises TlogFiguresError when a vehicle
+    has no positions or no origin, or the phase never started.
+    """
+    leader_v = mission.leader_vehicle
+    followers = list(mission.followers)
+    sysids = [v.sysid for v in mission.vehicles]
+    log = read_tlog(
+        path,
+        sysids,
+        [v.sysid for v in followers],
+        mission.gcs.sysid if gcs_sysid is None else gcs_sysid,
+    )
+    if log.formation_start is None:
+        raise TlogFiguresError(f"{path}: the GCS never sent a follower a velocity setpoint")
+    for v in mission.vehicles:
+        tr = log.tracks[v.sysid]
+        if len(tr.t) < 2:
+            raise TlogFiguresError(f"{path}: no LOCAL_POSITION_NED from {v.name} ({v.sysid})")
+        if tr.origin is None:
+            raise TlogFiguresError(f"{path}: no GPS_GLOBAL_ORIGIN from {v.name} ({v.sysid})")
+    ref = log.tracks[leader_v.sysid].origin
+    start = log.formation_start
+    duration = mission.flight_duration
+    t = start + np.arange(0.0, duration, 1.0 / GRID_RATE)
+    common = {}
+    vels = {}
+    for v in mission.vehicles:
+        tr = log.tracks[v.sysid]
+        common[v.sysid] = _interp(t, tr, tr.pos) + _offset(ref, tr.origin)
+        vels[v.sysid] = _interp(t, tr, tr.vel)
+    lpos, lvel = common[leader_v.sysid], vels[leader_v.sysid]
+    course = _course(t, lvel, log.tracks[leader_v.sysid], mission)
+    slots = np.array([v.slot for v in followers], dtype=float)
+    c, s = np.cos(course), np.sin(course)
+    err = np.full((len(t), len(followers)), math.nan)
+    for i, v in enumerate(followers):
+        f, r, d = slots[i]
+        slot = np.stack([lpos[:, 0] + c * f - s * r, lpos[:, 1] + s * f + c * r,
+                         lpos[:, 2] + d], axis=1)  # fmt: skip
+        err[:, i] = np.linalg.norm(slot - common[v.sysid], axis=1)
+    rel = t - start
+    formed = _time_to_form(rel, err, tolerance, hold)
+    after = rel >= formed if formed is not None else np.zeros(len(t), dtype=bool)
+    names = [v.name for v in mission.vehicles]
+    speeds = np.stack([np.hypot(vels[s_][:, 0], vels[s_][:, 1]) for s_ in sysids], axis=1)
+    phases = []
+    profile = LeaderProfile(mission.leader)
+    for k, (a, b, label) in enumerate(profile.labels()):
+        rows = (rel >= a) & (rel < b)
+        if not rows.any():
+            continue
+        kept = rows & after
+        phases.append(
+            {
+                "segment": k,
+                "label": label,
+                "start": a,
+                "end": b,
+                "rms": _rms(err[kept]),
+                "peak": _peak(err[kept]),
+                "rms_all": _rms(err[rows]),
+                "peak_all": _peak(err[rows]),
+                "mean_speed": {n: _mean(speeds[rows, j]) for j, n in enumerate(names)},
+            }
+        )
+    positions = np.stack([common[s_] for s_ in sysids], axis=1)  # (T, N, 3)
+    diff = positions[:, :, None, :] - positions[:, None, :, :]
+    dist = np.linalg.norm(diff, axis=3)
+    n = len(sysids)
+    dist[:, np.arange(n), np.arange(n)] = math.inf
+    dist = np.where(np.isfinite(dist), dist, math.inf)
+    k = int(np.argmin(dist.min(axis=(1, 2))))
+    i, j = np.unravel_index(int(np.argmin(dist[k])), (n, n))
+    return {
+        "time_to_form": formed,
+        "formation_start": start,
+        "max_error_kept": _peak(err[after]),
+        "phases": phases,
+        "followers": {
+            v.name: {"rms": _rms(err[after, q]), "peak": _peak(err[after, q])}
+            for q, v in enumerate(followers)
+        },
+        "min_separation": {
+            "distance": float(dist[k, i, j]),
+            "t": float(rel[k]),
+            "between": [names[i], names[j]],
+        },
+        "max_sample_delay": max(tr.max_delay for tr in log.tracks.values()),
+    }
+
+
+def _course(t: np.ndarray, lvel: np.ndarray, leader: Track, mission: Mission) -> np.ndarray:
+    """The leader's course on the grid: from its velocity, frozen when slow (hysteresis)."""
+    p = mission.formation
+    course = np.empty(len(t))
+    yaw = [y for (ty, y) in leader.yaw if ty <= t[0]]
+    psi = yaw[-1] if yaw else mission.leader.heading
+    trusted = False
+    for k in range(len(t)):
+        vn, ve = lvel[k, 0], lvel[k, 1]
+        speed = math.hypot(vn, ve) if math.isfinite(vn) else 0.0
+        if trusted and speed < p.course_freeze_speed:
+            trusted = False
+        elif not trusted and speed > p.course_trust_speed:
+            trusted = True
+        if trusted:
+            psi = math.atan2(ve, vn)
+        course[k] = psi
+    return course
+
+
+def _time_to_form(rel: np.ndarray, err: np.ndarray, tolerance: float, hold: float):
+    inside = np.all(np.nan_to_num(err, nan=math.inf) <= tolerance, axis=1)
+    begin = None
+    for k in range(len(rel)):
+        if not inside[k]:
+            begin = None
+            continue
+        if begin is None:
+            begin = k
+        if rel[k] - rel[begin] >= hold:
+            return float(rel[begin])
+    return None
+
+
+def _rms(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(x * x))) if x.size else None
+
+
+def _peak(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(np.max(x)) if x.size else None
+
+
+def _mean(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(np.mean(x)) if x.size else None
