@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mission.loader import load_mission
 from flights.run import fly_offline
+from mission.loader import load_mission
 from vehicle_sim.vehicles import Vehicles
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -15,13 +15,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
-from flights.fly import fly
-from mission.loader import load_mission
+from flights.fleets import KINDS
+from flights.fly import environment_args, environment_of, fly
 from flights.run import ROOT, complete_run_folder, print_table
+from mission.loader import load_mission
 
 PAPER = ROOT / "mission" / "paper_table3.yaml"
 
@@ -45,18 +47,30 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="scripts/demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--mission", default=str(PAPER), help="mission file")
     p.add_argument("--speedup", type=float, default=2.0, help="flight clock speed")
-    p.add_argument("--flavour", choices=["ardupilot", "px4"], help="override the mission's")
+    p.add_argument(
+        "--vehicles",
+        choices=KINDS,
+        default="sim",
+        help="our simulator, or one real SITL instance per mission vehicle",
+    )
+    p.add_argument(
+        "--flavour",
+        choices=["ardupilot", "px4"],
+        help="with --vehicles sim: override the mission's flavours",
+    )
+    environment_args(p)
     p.add_argument("--duration", type=float, help="formation phase length, flight seconds")
     p.add_argument("--runs", default=str(ROOT / "runs"), help="where run folders go")
     args = p.parse_args(argv)
     mission = load_mission(args.mission)
-    run = new_run_folder(Path(args.runs))
+    run = new_run_folder(Path(args.runs).absolute())
     print(f"demo: flying {mission.name} live over UDP at {args.speedup:g}x; run folder {run}")
     gcs_args = ["--tlog", str(run / "gcs.tlog"), "--csv", str(run / "telemetry.csv"),
                 "--summary", str(run / "summary.json"), "--progress"]  # fmt: skip
     if args.duration is not None:
         gcs_args += ["--duration", str(args.duration)]
-    status = fly(args.mission, speedup=args.speedup, flavour=args.flavour, gcs_args=gcs_args,
+    status = fly(os.path.abspath(args.mission), vehicles=args.vehicles, speedup=args.speedup,
+                 flavour=args.flavour, environment=environment_of(args), gcs_args=gcs_args,
                  logs=run)  # fmt: skip
     summary_path = run / "summary.json"
     if not summary_path.exists():

@@ -1,59 +1,54 @@
-"""Fly a mission live: its simulated vehicles and the ground station, as two processes on UDP.
+"""Fly a mission live: its vehicles (our simulator or real SITL stacks) and the ground station.
 
-``python -m flights.fly MISSION [--speedup K] [--flavour F] [--tlog PATH] [--summary PATH]``
-(also ``scripts/fly``) starts ``python -m vehicle_sim --mission MISSION`` and
-``python -m gcs MISSION`` on a free loopback UDP port, both at the same
-speedup, and waits for the GCS to finish. Ctrl-C, SIGTERM or the GCS ending
-stops both cleanly and in order: the GCS first (it leaves every vehicle
-holding), then the vehicles. The children run in their own sessions, so a
-terminal's Ctrl-C reaches only this launcher, and die with it if it is
-killed (Linux parent-death signal): no orphans.
+``python -m flights.fly MISSION [--vehicles sim|arducopter-sitl|px4-sih] [--speedup K]
+[--flavour F] [--wind SPEED] ...`` (also ``scripts/fly``) starts the mission's
+vehicles (flights/fleets.py: one ``vehicle_sim`` process, or one real
+ArduCopter SITL or PX4 SIH instance per mission vehicle, each at its start
+as its home, with its sysid and its own working directory), then
+``python -m gcs MISSION`` listening where they send, both at the same speedup,
+and waits for the GCS to finish.
+
+Real stacks bind fixed ports by instance number: run as root, the launcher
+puts itself and everything it starts on a private loopback (flights/netns.py)
+first; otherwise it picks instance numbers that do not collide.
+
+Ctrl-C, SIGTERM or the GCS ending stops everything in order: the GCS first
+(it leaves every vehicle holding), then the vehicles, by pid. The children
+run in their own sessions, so a terminal's Ctrl-C reaches only this
+launcher, and die with it if it is killed (Linux parent-death signal): no
+orphans.
 """
 
 from __future__ import annotations
 
 import argparse
-import ctypes
 import os
+import shutil
 import signal
-import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
-#: Seconds to wait for a child to exit after SIGINT before it is killed.
+from flights import netns
+from flights.fleets import KINDS, ROOT, Environment, StackNotFound, die_with_parent, make_fleet
+from mission.loader import MissionError, load_mission
+
+#: Seconds to wait for the GCS to exit after SIGINT before it is killed.
 STOP_GRACE = 10.0
 
 
-def free_udp_port(host: str = "127.0.0.1") -> int:
-    """A UDP port on ``host`` that is free now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
-
-
-def _die_with_parent() -> None:
-    """In the child: get SIGTERM when the launcher dies (Linux), and lead a new session."""
-    os.setsid()
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
-def start(
-    args: list[str], log: Path | None = None, *, keep_stdout: bool = False
-) -> subprocess.Popen:
-    """``python ARGS`` as a child; its output to ``log`` (only stderr with ``keep_stdout``)."""
+def start_gcs(args: list[str], log: Path | None = None) -> subprocess.Popen:
+    """``python -m gcs ARGS`` as a child; its log lines to ``log`` (status stays on stdout)."""
     out = open(log, "w") if log is not None else None  # noqa: SIM115 (owned by the child)
-    return subprocess.Popen(
-        [sys.executable, *args],
-        stdout=None if keep_stdout else out,
-        stderr=out if keep_stdout else (subprocess.STDOUT if out else None),
-        preexec_fn=_die_with_parent,
-    )
+    try:
+        return subprocess.Popen(
+            [sys.executable, "-m", "gcs", *args], cwd=ROOT, stderr=out, preexec_fn=die_with_parent
+        )
+    finally:
+        if out is not None:
+            out.close()
 
 
 def stop(proc: subprocess.Popen, grace: float = STOP_GRACE) -> int:
@@ -69,27 +64,37 @@ def stop(proc: subprocess.Popen, grace: float = STOP_GRACE) -> int:
 
 
 def fly(
-    mission: str,
+    mission_path: str,
     *,
+    vehicles: str = "sim",
     speedup: float = 1.0,
     flavour: str | None = None,
+    environment: Environment | None = None,
     gcs_args: list[str] | None = None,
     logs: Path | None = None,
+    private_network: bool | None = None,
 ) -> int:
     """Run vehicles and GCS until the GCS ends (or SIGINT/SIGTERM); returns the GCS's status.
 
-    With ``logs`` the vehicles' output and the GCS's log lines go to
-    ``vehicles.log`` and ``gcs.log`` there; the GCS's status stays on stdout.
+    ``logs`` gets ``gcs.log`` and the vehicles' output (``vehicles.log``, or one
+    working directory per real instance); without it they go to a temporary
+    folder, removed afterwards. ``private_network`` (default: as root, for real
+    stacks) enters a private network namespace first; it is irreversible for
+    this process.
     """
-    port = free_udp_port()
-    sim_args = ["-m", "vehicle_sim", "--mission", mission, "--speedup", str(speedup),
-                "--connect", f"udpout:127.0.0.1:{port}"]  # fmt: skip
-    if flavour:
-        sim_args += ["--flavour", flavour]
-    gcs = [
-        "-m", "gcs", mission, "--listen", f"udpin:127.0.0.1:{port}", "--speedup", str(speedup),
-        *(gcs_args or []),
-    ]  # fmt: skip
+    mission = load_mission(mission_path)
+    if private_network is None:
+        private_network = vehicles != "sim" and netns.can_unshare()
+    if private_network:
+        netns.enter_private_loopback()
+    scratch = None
+    if logs is None:
+        scratch = Path(tempfile.mkdtemp(prefix="formation-fly-"))
+    workdir = logs if logs is not None else scratch
+    fleet = make_fleet(
+        vehicles, mission, mission_path, speedup=speedup, workdir=workdir, flavour=flavour,
+        environment=environment, private_network=private_network,
+    )  # fmt: skip
     stopping = False
 
     def on_signal(signum, frame):
@@ -97,29 +102,70 @@ def fly(
         stopping = True
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    ground = start(gcs, logs / "gcs.log" if logs else None, keep_stdout=logs is not None)
-    vehicles = start(sim_args, logs / "vehicles.log" if logs else None)
+    ground = None
     try:
+        links = fleet.start()
+        gcs = [mission_path, "--speedup", f"{speedup:g}", *(gcs_args or [])]
+        for link in links:
+            gcs += ["--listen", link]
+        ground = start_gcs(gcs, logs / "gcs.log" if logs else None)
         while ground.poll() is None and not stopping:
-            if vehicles.poll() is not None:
-                print(f"fly: the vehicles exited ({vehicles.returncode})", file=sys.stderr)
+            gone = fleet.exited()
+            if gone:
+                print(f"fly: vehicle processes exited: {gone}", file=sys.stderr)
                 break
             time.sleep(0.05)
     finally:
-        status = stop(ground)
-        stop(vehicles)
+        status = stop(ground) if ground is not None else 1
+        fleet.stop()
         for s, handler in old.items():
             signal.signal(s, handler)
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
     return status
+
+
+def environment_args(p: argparse.ArgumentParser) -> None:
+    """The disturbance options shared by scripts/fly and scripts/demo."""
+    p.add_argument(
+        "--wind",
+        type=float,
+        default=0.0,
+        metavar="M/S",
+        help="wind speed (ArduCopter SITL's SIM_WIND_SPD; PX4 SIH has no wind)",
+    )
+    p.add_argument(
+        "--wind-dir",
+        type=float,
+        default=0.0,
+        metavar="DEG",
+        help="where the wind blows from, degrees",
+    )
+    p.add_argument("--turbulence", type=float, default=0.0, metavar="M/S",
+                   help="wind turbulence (SIM_WIND_TURB)")  # fmt: skip
+
+
+def environment_of(args: argparse.Namespace) -> Environment:
+    return Environment(args.wind, args.wind_dir, args.turbulence)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m flights.fly", description=__doc__.split("\n\n")[0])
     p.add_argument("mission")
-    p.add_argument("--speedup", type=float, default=1.0, help="vehicles' and GCS's clock speed")
     p.add_argument(
-        "--flavour", choices=["ardupilot", "px4"], help="override the mission's flavours"
+        "--vehicles",
+        choices=KINDS,
+        default="sim",
+        help="our simulator, or one real SITL instance per mission vehicle",
     )
+    p.add_argument("--speedup", type=float, default=1.0, help="vehicles' and GCS's clock speed")
+    p.add_argument("--flavour", choices=["ardupilot", "px4"],
+                   help="with --vehicles sim: override the mission's flavours")  # fmt: skip
+    environment_args(p)
+    p.add_argument("--network", choices=["auto", "private", "host"], default="auto",
+                   help="private: a network namespace of its own (root); auto: private for real "
+                   "stacks when root")  # fmt: skip
+    p.add_argument("--logs", help="folder for gcs.log and the vehicles' output and working dirs")
     p.add_argument("--tlog", help="GCS tlog path")
     p.add_argument("--summary", help="GCS summary JSON path")
     p.add_argument("--duration", type=float, help="formation phase length, flight seconds")
@@ -128,10 +174,23 @@ def main(argv: list[str] | None = None) -> int:
     extra = []
     for flag in ("tlog", "summary", "duration"):
         if getattr(args, flag) is not None:
-            extra += [f"--{flag}", str(getattr(args, flag))]
+            extra += [f"--{flag}", str(Path(getattr(args, flag)).absolute())
+                      if flag != "duration" else str(args.duration)]  # fmt: skip
     if args.quiet:
         extra.append("--quiet")
-    return fly(args.mission, speedup=args.speedup, flavour=args.flavour, gcs_args=extra)
+    private = {"auto": None, "private": True, "host": False}[args.network]
+    if private and not netns.can_unshare():
+        print("fly: --network private needs root", file=sys.stderr)
+        return 2
+    try:
+        return fly(
+            os.path.abspath(args.mission), vehicles=args.vehicles, speedup=args.speedup,
+            flavour=args.flavour, environment=environment_of(args), gcs_args=extra,
+            logs=Path(args.logs).absolute() if args.logs else None, private_network=private,
+        )  # fmt: skip
+    except (MissionError, StackNotFound) as err:
+        print(f"fly: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

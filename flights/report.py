@@ -293,7 +293,7 @@ def paper_table(metrics: dict) -> list[tuple[str, str, str]]:
     rows = [
         ("time to form (all within 0.3 m, held 3 s)", "about 7 s",
          f"{ttf:.1f} s" if ttf is not None else "not formed"),
-        ("largest slot error once formed (from 7 s)", "formation \"kept very well\"",
+        ("largest slot error once formed", "formation \"kept very well\"",
          m(metrics.get("max_error_kept"))),
         ("RMS slot error, straight legs (worst leg)", "-", m(max(straight) if straight else None)),
         ("RMS slot error, turn", "-", m(max(turn) if turn else None)),

@@ -124,8 +124,8 @@ SINGLE_VEHICLE = ROOT / "mission" / "single_vehicle.yaml"
 
 def complete_run_folder(run_dir: Path, summary: dict, mission: Mission, command: str) -> dict:
     """Add the single-vehicle flight (Fig. 7, flown offline), metrics.json, plots, report.md."""
-    from mission.loader import load_mission
     from flights.report import write_report
+    from mission.loader import load_mission
 
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     single = load_mission(SINGLE_VEHICLE)

@@ -66,6 +66,10 @@ class Dialect:
     prestream: float
     #: True: take off with MAV_CMD_NAV_TAKEOFF; False: with a position setpoint.
     takeoff_by_command: bool
+    #: True: a setpoint's acceleration is pure feedforward to the velocity controller
+    #: (PX4), so the GCS adds drag × velocity to it; False: it is the derivative of the
+    #: velocity target, integrated into it (ArduCopter GUIDED).
+    acceleration_feedforward: bool = False
 
     def mode_name(self, custom_mode: int) -> str:
         if self.flavour == "px4":
@@ -103,6 +107,7 @@ PX4 = Dialect(
     land=px4_custom_mode(4, 6),
     prestream=1.5,
     takeoff_by_command=False,
+    acceleration_feedforward=True,
 )
 DIALECTS = {"ardupilot": ARDUCOPTER, "px4": PX4}
 

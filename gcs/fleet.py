@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gcs.drag import DragEstimate
 from mission import geo
 from mission.geo import Geodetic
 from mission.model import Mission, Vehicle
@@ -37,6 +38,12 @@ MAX_ANGLE = 2.0 * math.pi  # rad, |roll|, |pitch|, |yaw| of ATTITUDE (MAVLink: -
 #: one means the vehicle rebooted; a smaller step back is a reordered or
 #: duplicated sample and is ignored (counted in ``out_of_order``), s.
 REBOOT_JUMP = 5.0
+#: How fast a vehicle's clock may fall behind the GCS's (a lockstep simulator
+#: under load runs a few per cent slow) and its samples still be placed by the
+#: lower envelope of their delays, s per s.
+CLOCK_DRIFT = 0.05
+#: A sample is taken to be at most this much older than its arrival, s.
+MAX_LATE = 0.5
 
 FLAVOUR_OF_AUTOPILOT = {
     mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot",
@@ -59,8 +66,17 @@ class VehicleState:
     local_pos: np.ndarray | None = None
     local_vel: np.ndarray | None = None
     boot_time: float | None = None
+    #: When the newest sample arrived, and when it was taken, on the GCS clock (s).
     position_at: float | None = None
+    sample_at: float | None = None
+    #: GCS time minus vehicle time of its least delayed samples (their lower
+    #: envelope, allowed to rise CLOCK_DRIFT s per s, and never more than
+    #: MAX_LATE below the newest sample's), s.
+    clock_offset: float | None = None
     yaw: float = 0.0
+    #: Its airframe's linear drag, estimated in flight from ATTITUDE and LOCAL_POSITION_NED
+    #: (gcs/drag.py).
+    drag: DragEstimate = field(default_factory=DragEstimate)
     origin: Geodetic | None = None
     home: Geodetic | None = None
     #: Offset of the vehicle's local origin in the common frame, NED m.
@@ -96,12 +112,17 @@ class VehicleState:
         return self.local_pos + self.origin_offset
 
     def fresh(self, now: float, timeout: float) -> bool:
-        """Whether its position is known in the common frame and newer than ``timeout`` s."""
+        """Whether its position is known in the common frame and was taken less than
+        ``timeout`` s ago."""
         return (
-            self.position_at is not None
+            self.sample_at is not None
             and self.origin_offset is not None
-            and now - self.position_at <= timeout
+            and now - self.sample_at <= timeout
         )
+
+    def age(self, now: float) -> float:
+        """How long ago its newest position sample was taken, s (0 if none)."""
+        return max(now - self.sample_at, 0.0) if self.sample_at is not None else 0.0
 
     def heard(self, now: float, timeout: float = 3.0) -> bool:
         return self.heartbeat_at is not None and now - self.heartbeat_at <= timeout
@@ -179,13 +200,27 @@ class Fleet:
             return False
         boot = msg.time_boot_ms / 1000.0
         if s.boot_time is not None and boot < s.boot_time - REBOOT_JUMP:
-            s.boot_time = None  # the vehicle rebooted
+            s.boot_time = s.clock_offset = None  # the vehicle rebooted
         if s.boot_time is not None and boot <= s.boot_time:
             s.out_of_order += 1
             return True  # a duplicate or reordered sample: keep the newer one
+        # Where the sample sits on the GCS clock: datagrams that arrive late or in a
+        # bunch (a loaded machine, a radio) are put back at the instant they were taken.
+        lag = now - boot
+        if s.clock_offset is None:
+            s.clock_offset = lag
+        else:
+            rise = CLOCK_DRIFT * (now - s.position_at)
+            s.clock_offset = max(min(s.clock_offset + rise, lag), lag - MAX_LATE)
         s.local_pos, s.local_vel, s.boot_time = pos, vel, boot
         s.position_at = now
+        s.sample_at = boot + s.clock_offset
         s.position_updates += 1
+        flying = s.armed and s.landed_state in (
+            mavlink.MAV_LANDED_STATE_IN_AIR,
+            mavlink.MAV_LANDED_STATE_UNDEFINED,
+        )
+        s.drag.velocity(boot, vel, flying)
         return True
 
     def _attitude(self, s: VehicleState, msg: Message, now: float) -> bool:
@@ -193,6 +228,7 @@ class Fleet:
         if not all(math.isfinite(a) and abs(a) <= MAX_ANGLE for a in angles):
             return False
         s.yaw = msg.yaw
+        s.drag.attitude(msg.time_boot_ms / 1000.0, *angles)
         return True
 
     def _origin(self, s: VehicleState, msg: Message, now: float) -> bool:

@@ -20,8 +20,9 @@ slot (forward, right) of follower i (DESIGN.md, "The formation law"):
    the PI correction capped at sqrt(2 max_accel |e|) so a follower far from
    its slot arrives without overshooting (a vehicle that brakes at max_accel
    cannot stop from a faster approach; no effect below |e| = 2 max_accel/kp²),
-   anti-windup (no integration while saturated, and a bound), integrator
-   reset when a follower (re)joins, non-finite input refused;
+   anti-windup (integration only within ``integrator_zone`` of the slot, none
+   while saturated, and a bound), integrator reset when a follower (re)joins,
+   non-finite input refused;
 6. the course is trusted above ``course_trust_speed`` and frozen below
    ``course_freeze_speed`` (hysteresis); at start it is the leader's yaw; the
    formation's frame follows it at most ``course_max_rate`` (a hand-flown
@@ -75,17 +76,35 @@ class Leader:
 
 
 @dataclass(frozen=True)
+class LeaderPlan:
+    """What the leader has been told to do now, when the GCS flies it (a scripted profile):
+    velocity (3,) m/s and acceleration (3,) m/s², NED, and its course rate (rad/s) and
+    course acceleration (rad/s²). Fed forward instead of the same figures estimated from
+    the leader's telemetry, the followers are commanded together with the leader, so they
+    lag their commands as it lags its own."""
+
+    vel: np.ndarray
+    acc: np.ndarray
+    course_rate: float
+    course_accel: float
+
+
+@dataclass(frozen=True)
 class Followers:
     """The followers' states, common frame NED: ``pos`` and ``vel`` (M, 3), ``slots`` (M, 3).
 
     ``fresh`` (M,) says which followers have current telemetry; the others
-    get no command and their integrators reset when they come back.
+    get no command and their integrators reset when they come back. ``drag``
+    (M,) 1/s is each follower's linear drag where its autopilot takes the
+    setpoint's acceleration as pure feedforward (PX4), else 0: the law adds
+    drag × commanded velocity to the acceleration it sends.
     """
 
     pos: np.ndarray
     vel: np.ndarray
     slots: np.ndarray
     fresh: np.ndarray
+    drag: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -183,7 +202,11 @@ def _update_course(p: Formation, st: LawState, leader: Leader, dt: float) -> Law
 
 
 def step(
-    p: Formation, st: LawState, leader: Leader, followers: Followers
+    p: Formation,
+    st: LawState,
+    leader: Leader,
+    followers: Followers,
+    plan: LeaderPlan | None = None,
 ) -> tuple[Command, LawState]:
     """One control cycle of the law for M followers; returns their commands and the new state.
 
@@ -213,6 +236,7 @@ def step(
             f"follower arrays must be (M, 3): pos {pos.shape}, vel {vel.shape}, slots {slots.shape}"
         )
     fresh = np.asarray(followers.fresh, dtype=bool).reshape(m)
+    drag = np.zeros(m) if followers.drag is None else np.asarray(followers.drag, dtype=float)
     fresh = fresh & np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1)
     dt = leader.t - st.t if st.started else 0.0
     if dt < 0:
@@ -246,12 +270,23 @@ def step(
 
     kp = np.array([p.forward.kp, p.lateral.kp])
     ki = np.array([p.forward.ki, p.lateral.ki])
-    ff = lv[:2] + rate * (s @ (r @ J).T)  # v_L + ψ̇ R J s_i
-    trial = integral + err * dt
+    if plan is not None:
+        f_vel, f_acc, f_rate, f_racc = plan.vel, plan.acc, plan.course_rate, plan.course_accel
+    else:
+        f_vel, f_acc, f_rate, f_racc = lv, acc_l, rate, st.course_accel
+    ff = f_vel[:2] + f_rate * (s @ (r @ J).T)  # v_L + ψ̇ R J s_i
+    # conditional integration: near the slot, or where it unwinds the integral (forming
+    # from afar winds nothing up, and an integral held over a large error still unwinds)
+    near = (np.hypot(err[:, 0], err[:, 1]) < p.integrator_zone)[:, None]
+    trial = integral + err * dt * (near | (err * integral < 0.0))
     np.clip(trial, -p.integrator_limit, p.integrator_limit, out=trial)
     correction = kp * err + ki * trial  # leader frame
     size = np.hypot(correction[:, 0], correction[:, 1])
-    cap = np.sqrt(2.0 * p.max_accel * np.hypot(err[:, 0], err[:, 1]))
+    # approach: no faster than a vehicle that reacts after response_time and then brakes
+    # at approach_accel can stop from, d = v τ + v²/2a
+    a, tau_r = p.approach_accel, p.response_time
+    dist = np.hypot(err[:, 0], err[:, 1])
+    cap = np.sqrt((a * tau_r) ** 2 + 2.0 * a * dist) - a * tau_r
     capped = size > cap
     correction[capped] *= (cap[capped] / size[capped])[:, None]
     cmd = correction @ r.T + ff
@@ -279,7 +314,10 @@ def step(
     acc_cmd = np.zeros((m, 3))
     if p.accel_feedforward:
         # a_L + ψ̈ R J s_i − ψ̇² R s_i
-        acc_cmd[:, :2] = acc_l[:2] + st.course_accel * (s @ (r @ J).T) - rate * rate * (s @ r.T)
+        acc_cmd[:, :2] = f_acc[:2] + f_racc * (s @ (r @ J).T) - f_rate * f_rate * (s @ r.T)
+        # what an autopilot taking the acceleration as pure feedforward (PX4) must add to
+        # hold the commanded velocity against its airframe's drag
+        acc_cmd[:, :2] += drag[:, None] * cmd
         acc_cmd[over] = 0.0
     vel_cmd[~fresh] = 0.0
     acc_cmd[~fresh] = 0.0

@@ -69,7 +69,7 @@ CLIMB_TIMEOUT = 20.0
 #: After the end action is asked, give up waiting for confirmation after this long, s.
 END_TIMEOUT = 30.0
 #: Samples are brought forward to the cycle time by at most this much, s.
-MAX_EXTRAPOLATION = 0.25
+MAX_EXTRAPOLATION = 0.5
 
 
 class Phase(Enum):
@@ -175,13 +175,11 @@ def _airborne(s: VehicleState) -> bool:
 def _now_position(s: VehicleState, now: float) -> np.ndarray:
     """A vehicle's common-frame position brought forward to ``now`` from its last sample.
 
-    Samples of different vehicles arrive at different times (and vehicle clocks
-    are not comparable), so each is moved on by its age on the GCS clock, at
-    its own velocity: the law and the figures then compare positions of one
-    instant.
+    Samples of different vehicles are taken at different times, so each is moved
+    on by its age (from the instant it was taken, gcs/fleet.py) at its own
+    velocity: the law and the figures then compare positions of one instant.
     """
-    age = min(max(now - s.position_at, 0.0), MAX_EXTRAPOLATION)
-    return s.common_pos + s.local_vel * age
+    return s.common_pos + s.local_vel * min(s.age(now), MAX_EXTRAPOLATION)
 
 
 def _result_name(result: int) -> str:
@@ -266,7 +264,8 @@ class Manager:
         rate = self.gcs.telemetry_rate
         self.streams = {
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: rate,
-            mavlink.MAVLINK_MSG_ID_ATTITUDE: min(rate, 4.0),  # yaw: the course before moving
+            # yaw: the course before moving; roll and pitch: the drag estimate (gcs/drag.py)
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: min(rate, 10.0),
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
             mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 2.0,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
@@ -277,6 +276,11 @@ class Manager:
     # ---- helpers ---------------------------------------------------------------
     def _ms(self, now: float) -> int:
         return int(now * 1000.0) & 0xFFFFFFFF
+
+    def _t_rel(self, now: float) -> float:
+        """Seconds into the formation phase, to the microsecond (a tlog's resolution, so a
+        replay makes the same decisions at the profile's boundaries as the flight did)."""
+        return round(now - self.formation_start, 6)
 
     def _set_phase(self, phase: Phase, now: float, why: str = "") -> None:
         self.phase = phase
@@ -354,7 +358,8 @@ class Manager:
             self.params,
             self.law_state,
             formation.Leader(leader.boot_time, leader_pos, leader.local_vel, leader.yaw),
-            formation.Followers(pos, vel, self.slots, fresh),
+            formation.Followers(pos, vel, self.slots, fresh, self._drags()),
+            self._plan(now),
         )
         self.last_command = cmd
         out: list[Outgoing] = []
@@ -375,6 +380,24 @@ class Manager:
         self._record_cycle(now, cmd, errors, leader_pos, pos, vel)
         return out
 
+    def _drag(self, s: VehicleState) -> float:
+        """The drag to feed forward to this vehicle's acceleration setpoints, 1/s."""
+        return s.drag.k if self._dialect(s).acceleration_feedforward else 0.0
+
+    def _drags(self) -> np.ndarray:
+        return np.array([self._drag(f) for f in self.followers])
+
+    def _plan(self, now: float) -> formation.LeaderPlan | None:
+        """A scripted leader's commanded motion now (the profile), for the law's feedforward."""
+        if self.profile is None:
+            return None
+        t_rel = self._t_rel(now)
+        c = self.profile.at(t_rel)
+        rate, rate_acc = self.profile.smoothed_course_rate(t_rel, self.params.course_rate_window)
+        return formation.LeaderPlan(
+            np.array([c.vel[0], c.vel[1], 0.0]), np.array([c.acc[0], c.acc[1], 0.0]), rate, rate_acc
+        )
+
     def _record_cycle(
         self,
         now: float,
@@ -385,7 +408,7 @@ class Manager:
         vel: np.ndarray,
     ) -> None:
         """Keep the cycle (``self.cycle``) and feed the figures; rows in mission order."""
-        t_rel = now - self.formation_start
+        t_rel = self._t_rel(now)
         if self.profile is not None:
             c = self.profile.at(t_rel)
             segment, label = c.index, c.label
@@ -588,7 +611,7 @@ class Manager:
         )
 
     def _formation(self, now: float, setpoint_due: bool) -> list[Outgoing]:
-        t_rel = now - self.formation_start
+        t_rel = self._t_rel(now)
         if t_rel >= self.mission.flight_duration:
             self.end_reason = "flight complete"
             self._set_phase(Phase.END, now, f"{self.mission.end_action} ({self.end_reason})")
@@ -605,6 +628,7 @@ class Manager:
             pos[:2] += self.profile.path(t_rel)
             vel = np.array([c.vel[0], c.vel[1], 0.0])
             acc = np.array([c.acc[0], c.acc[1], 0.0])
+            acc = acc + self._drag(leader) * vel
             out.append((leader.sysid, ap.trajectory_setpoint(leader.sysid, ms, pos, vel, acc)))
             self._leader_cmd = vel
         if not leader.fresh(now, self.gcs.stale_timeout):
@@ -686,7 +710,7 @@ class Manager:
     def _progress(self, now: float) -> str:
         if self.phase != Phase.FORMATION:
             return ""
-        t_rel = now - self.formation_start
+        t_rel = self._t_rel(now)
         label = self.profile.at(t_rel).label if self.profile is not None else "external leader"
         worst = np.nanmax(self.last_errors) if np.isfinite(self.last_errors).any() else math.nan
         return f"  t+{t_rel:5.1f}/{self.mission.flight_duration:g} s  {label}  worst {worst:.2f} m"

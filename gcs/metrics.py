@@ -8,9 +8,9 @@ the issue state their figures:
 * **time to form**: the first time every follower is within ``tolerance``
   (0.3 m) of its slot and stays there for ``hold`` (3 s);
 * **kept** figures (``rms``, ``peak`` per phase and per follower): from the
-  moment the formation is formed, but not before the paper's 7 s
-  (``deadline``), when the paper has it formed: keeping the formation, not
-  forming it. ``rms_all`` and ``peak_all`` cover every sample;
+  moment the formation is formed (keeping it, not forming it); ``rms_all``
+  and ``peak_all`` cover every sample. flights/tlog_figures.py recomputes the
+  same figures from the tlog's telemetry alone;
 * **minimum separation** between any two vehicles, leader included, over the
   whole formation phase;
 * **mean ground speed** of every vehicle per phase (paper Fig. 11: in a turn
@@ -28,8 +28,6 @@ import numpy as np
 FORM_TOLERANCE = 0.3
 #: ... and formed once every follower has stayed in its slot this long, s.
 FORM_HOLD = 3.0
-#: The paper forms in about 7 s; keeping figures start no earlier, s.
-FORM_DEADLINE = 7.0
 
 
 @dataclass
@@ -40,7 +38,6 @@ class FlightMetrics:
     vehicles: list[str]
     tolerance: float = FORM_TOLERANCE
     hold: float = FORM_HOLD
-    deadline: float = FORM_DEADLINE
     t: list[float] = field(default_factory=list)
     segment: list[int] = field(default_factory=list)
     label: list[str] = field(default_factory=list)
@@ -95,7 +92,7 @@ class FlightMetrics:
         t = np.array(self.t)
         err = np.array(self.errors)
         formed = self.time_to_form()
-        kept_from = max(formed, self.deadline) if formed is not None else math.inf
+        kept_from = formed if formed is not None else math.inf
         out: dict = {
             "samples": len(t),
             "duration": float(t[-1] - t[0]),

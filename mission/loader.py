@@ -70,7 +70,8 @@ _VEHICLE_KEYS = (
     "name", "sysid", "role", "slot", "start", "origin", "flavour", "frame", "connection",
 )  # fmt: skip
 _FORMATION_KEYS = (
-    "gains", "max_speed", "max_accel", "max_climb", "integrator_limit", "course",
+    "gains", "max_speed", "max_accel", "approach_accel", "response_time", "max_climb",
+    "integrator_limit", "integrator_zone", "course", "course_rate_window",
     "estimate_tau", "accel_feedforward", "lead_time", "yaw", "min_spacing",
 )  # fmt: skip
 _GAINS_KEYS = ("forward", "lateral", "vertical")
@@ -599,14 +600,20 @@ def _formation(top: _Map) -> Formation:
         vertical_kp=vertical_kp,
         max_speed=m.read("max_speed", _num(gt=0, unit="m/s"), d.max_speed),
         max_accel=m.read("max_accel", _num(gt=0, unit="m/s²"), d.max_accel),
+        approach_accel=m.read("approach_accel", _num(gt=0, unit="m/s²"), d.approach_accel),
+        response_time=m.read("response_time", _num(ge=0, le=2, unit="s"), d.response_time),
         max_climb=m.read("max_climb", _num(gt=0, unit="m/s"), d.max_climb),
         integrator_limit=m.read("integrator_limit", _num(ge=0, unit="m·s"), d.integrator_limit),
+        integrator_zone=m.read("integrator_zone", _num(gt=0, unit="m"), d.integrator_zone),
         course_trust_speed=trust,
         course_freeze_speed=freeze,
         course_max_rate=max_rate,
         estimate_tau=m.read("estimate_tau", _num(gt=0, unit="s"), d.estimate_tau),
         accel_feedforward=m.read("accel_feedforward", _boolean, d.accel_feedforward),
         lead_time=m.read("lead_time", _num(ge=0, le=1, unit="s"), d.lead_time),
+        course_rate_window=m.read(
+            "course_rate_window", _num(ge=0, le=3, unit="s"), d.course_rate_window
+        ),
         yaw=m.read("yaw", _choice(YAW_MODES), d.yaw),
         min_spacing=m.read("min_spacing", _num(gt=0, unit="m"), d.min_spacing),
     )

@@ -85,18 +85,25 @@ class Gains:
 class Formation:
     """Parameters of the formation law (gcs/formation.py)."""
 
-    forward: Gains = Gains(1.0, 0.1)
-    lateral: Gains = Gains(1.0, 0.1)
+    forward: Gains = Gains(2.0, 0.1)
+    lateral: Gains = Gains(2.0, 0.1)
     #: Altitude channel proportional gain, 1/s.
     vertical_kp: float = 1.0
     #: Horizontal speed command limit, m/s.
     max_speed: float = 5.0
     #: Horizontal command acceleration limit, m/s².
     max_accel: float = 3.0
+    #: A follower far from its slot closes in no faster than a vehicle that reacts after
+    #: ``response_time`` s and then brakes at ``approach_accel`` m/s² can stop from.
+    approach_accel: float = 2.0
+    response_time: float = 0.3
     #: Vertical speed command limit, m/s.
     max_climb: float = 1.5
     #: Anti-windup: limit on each integrated error, m·s.
     integrator_limit: float = 2.0
+    #: The error is integrated only while the follower is this close to its slot, m
+    #: (forming from far away winds nothing up).
+    integrator_zone: float = 0.5
     #: Leader course is trusted above this ground speed, m/s ...
     course_trust_speed: float = 1.0
     #: ... and frozen below this one (hysteresis), m/s.
@@ -112,6 +119,9 @@ class Formation:
     #: Predict the leader's state this far ahead to cover telemetry and
     #: velocity-loop lag, s (0: no prediction).
     lead_time: float = 0.0
+    #: A scripted leader's course rate is fed forward averaged over a window this many
+    #: seconds either side (a turn entered at once becomes a ramp across the entry), s.
+    course_rate_window: float = 0.3
     #: "hold": followers keep their yaw; "course": they face the leader's course.
     yaw: str = "hold"
     #: Minimum allowed distance between two slots (and the leader), m.

@@ -155,6 +155,29 @@ class LeaderProfile:
         label = piece.segment.label or piece.segment.kind
         return LeaderCommand(v, self._acceleration(piece, tau, v), label, index)
 
+    def course_rate(self, t: float) -> float:
+        """The commanded course rate at ``t``, rad/s, positive right (0 below 0.1 m/s)."""
+        c = self.at(t)
+        v2 = float(c.vel @ c.vel)
+        return float(c.vel[0] * c.acc[1] - c.vel[1] * c.acc[0]) / v2 if v2 > 0.01 else 0.0
+
+    def smoothed_course_rate(self, t: float, half: float) -> tuple[float, float]:
+        """The course rate averaged over [t - half, t + half] (rad/s) and the derivative of
+        that average (rad/s²). The centred average leaves a rate that changes linearly (a
+        ramped turn) as it is, and spreads a step (a turn entered at once) into a ramp
+        across it."""
+        if half <= 0.0:
+            return self.course_rate(t), 0.0
+        accel = (self.course_rate(t + half) - self.course_rate(t - half)) / (2.0 * half)
+        before, after = self.at(t - half).vel, self.at(t + half).vel
+        if min(np.hypot(*before), np.hypot(*after)) > _MOVING:
+            # moving at both ends: the average rate is the course change over the window
+            turned = math.atan2(before[0] * after[1] - before[1] * after[0], before @ after)
+            return turned / (2.0 * half), accel
+        xs = np.linspace(t - half, t + half, 41)
+        rates = np.array([self.course_rate(x) for x in xs])
+        return float(np.sum(0.5 * (rates[1:] + rates[:-1])) / (len(xs) - 1)), accel
+
     def path(self, t: float) -> np.ndarray:
         """Displacement (north, east) m from the start of the profile at ``t`` s."""
         t = min(max(t, 0.0), float(self._grid[-1]))

@@ -110,7 +110,8 @@ class Gcs:
     def command(
         self, command: int, *params: float, index: int = 0, confirmation: int = 0, target: int = -1
     ) -> Message:
-        """COMMAND_LONG (unused params NaN); returns its one COMMAND_ACK."""
+        """COMMAND_LONG (unused params NaN); returns its final COMMAND_ACK (PX4 answers a
+        DO_SET_MODE twice: ACCEPTED at once, then the result)."""
         replies = self.command_replies(
             command, *params, index=index, confirmation=confirmation, target=target
         )
@@ -137,8 +138,11 @@ class Gcs:
 
 def _ack_of(replies: Sequence[Message], command: int) -> Message:
     acks = [m for m in replies if m.get_type() == "COMMAND_ACK" and m.command == command]
-    assert len(acks) == 1, f"expected one COMMAND_ACK for {command}, got {replies}"
-    return acks[0]
+    expected = 2 if command == mavlink.MAV_CMD_DO_SET_MODE and len(acks) == 2 else 1
+    assert len(acks) == expected, f"expected one COMMAND_ACK for {command}, got {replies}"
+    if expected == 2:
+        assert acks[0].result == mavlink.MAV_RESULT_ACCEPTED
+    return acks[-1]
 
 
 def make_sim(
@@ -162,7 +166,7 @@ def flavour(request: pytest.FixtureRequest) -> str:
 def start_sim(*args: str) -> subprocess.Popen[str]:
     """``python -m vehicle_sim ARGS`` as a subprocess (text stdout/stderr pipes) that gets
     SIGTERM if the test process dies (flights.fly's parent-death hook): no orphans."""
-    from flights.fly import _die_with_parent
+    from flights.fleets import die_with_parent
 
     return subprocess.Popen(
         [PYTHON, "-m", "vehicle_sim", *args],
@@ -170,7 +174,7 @@ def start_sim(*args: str) -> subprocess.Popen[str]:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        preexec_fn=_die_with_parent,
+        preexec_fn=die_with_parent,
     )
 
 

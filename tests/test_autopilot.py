@@ -9,6 +9,7 @@ sleeps or reads the wall clock.
 from __future__ import annotations
 
 import math
+import struct
 
 import numpy as np
 import pytest
@@ -299,7 +300,7 @@ def test_px4_custom_mode_encoding_main_mode_byte_2_sub_mode_byte_3():
     assert PX4.POSCTL == 0x00030000 and PX4.AUTO_LAND == 0x06040000
     g = booted("px4")
     wait_estimate(g)
-    assert g.heartbeat().custom_mode == PX4.POSCTL
+    assert g.heartbeat().custom_mode == PX4.AUTO_LOITER  # real PX4 SIH boots in Hold
     assert g.command(M.MAV_CMD_DO_SET_MODE, 1, 4, 3).result == ACCEPTED  # HOLD
     assert g.heartbeat().custom_mode == 0x03040000
     assert g.command(M.MAV_CMD_DO_SET_MODE, 1, 3).result == ACCEPTED  # POSCTL
@@ -307,43 +308,43 @@ def test_px4_custom_mode_encoding_main_mode_byte_2_sub_mode_byte_3():
     assert g.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ACCEPTED
     assert g.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, NAN).result == ACCEPTED
     assert g.heartbeat().custom_mode == 0x02040000  # AUTO.TAKEOFF while climbing
-    g.run(8.0)
+    g.run(10.0)
     assert g.heartbeat().custom_mode == 0x03040000  # then AUTO.LOITER
 
 
-@pytest.mark.parametrize(
-    ("seconds", "hz"),
-    [(0.0, 1.0), (3.0, 1.0), (3.0, 1.8), (0.5, 10.0)],
-    ids=["no-setpoint", "1Hz", "1.8Hz", "10Hz-for-0.5s"],
-)
-def test_px4_offboard_refused_unless_setpoints_streamed_over_2_hz_for_1_s(seconds, hz):
+@pytest.mark.parametrize("age", [None, 1.1, 3.0], ids=["no-setpoint", "1.1s-old", "3s-old"])
+def test_px4_offboard_refused_without_a_setpoint_younger_than_com_of_loss_t(age):
+    """Real PX4 SIH: DO_SET_MODE OFFBOARD is answered ACCEPTED, then TEMPORARILY_REJECTED
+    when no setpoint younger than COM_OF_LOSS_T (1 s) has arrived."""
     g = booted("px4")
     wait_estimate(g)
     g.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    if seconds:
-        stream(g, target(), seconds, hz)
-    g.send(target())
-    ack = g.command(M.MAV_CMD_DO_SET_MODE, 1, 6)
-    assert ack.result == DENIED
-    assert g.heartbeat().custom_mode == PX4.POSCTL
+    if age is not None:
+        g.send(target())
+        g.run(age)
+    replies = g.command_replies(M.MAV_CMD_DO_SET_MODE, 1, 6)
+    acks = [m.result for m in replies if m.get_type() == "COMMAND_ACK"]
+    assert acks == [ACCEPTED, M.MAV_RESULT_TEMPORARILY_REJECTED]
+    assert g.heartbeat().custom_mode == PX4.AUTO_LOITER
     assert any("Offboard" in text for text in g.texts())
 
 
-def test_px4_offboard_accepted_after_1_s_of_streaming_at_3_hz_or_more():
+def test_px4_offboard_accepted_after_one_recent_setpoint():
     g = booted("px4")
     wait_estimate(g)
     g.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    stream(g, target(), 1.2, 3.0)
-    assert g.command(M.MAV_CMD_DO_SET_MODE, 1, 6).result == ACCEPTED
+    g.send(target())
+    g.run(0.5)
+    replies = g.command_replies(M.MAV_CMD_DO_SET_MODE, 1, 6)
+    assert [m.result for m in replies if m.get_type() == "COMMAND_ACK"] == [ACCEPTED, ACCEPTED]
     assert g.sim.autopilots[0].mode == PX4.OFFBOARD
     g.send(target())
     hb = g.heartbeat()
     assert hb.custom_mode == 0x00060000
 
 
-def test_px4_setpoint_loss_longer_than_com_of_loss_t_leaves_offboard_and_holds():
-    g = booted("px4")
-    hover(g, 4.0)
+def _lose_setpoints(g: Gcs) -> float:
+    """Fly 1 m/s north in OFFBOARD, then stop sending; returns when the last one went."""
     sp = target(vel=(1.0, 0.0, 0.0))
     stream(g, sp, 3.0)
     g.send(sp)
@@ -353,17 +354,50 @@ def test_px4_setpoint_loss_longer_than_com_of_loss_t_leaves_offboard_and_holds()
     g.run(0.2)
     assert g.sim.autopilots[0].mode != PX4.OFFBOARD
     assert any("Failsafe" in text for text in g.texts(t_last))
-    g.run(5.0)
+    return t_last
+
+
+def test_px4_setpoint_loss_without_rc_returns_home_by_default():
+    """COM_OBL_RC_ACT 0 (position mode) needs sticks: with none PX4 falls back to Return,
+    flies home at about 3 m/s and lands there."""
+    g = booted("px4")
+    hover(g, 4.0)
+    stream(g, target(vel=(3.0, 0.0, 0.0)), 4.0)  # away from home first
+    t_last = _lose_setpoints(g)
+    ap = g.sim.autopilots[0]
+    assert ap.mode == PX4.AUTO_RTL
+    g.run(8.0)
+    speeds = [math.hypot(m.vx, m.vy) for m in lpn(g, t_last + 2.0)]
+    assert 2.5 < max(speeds) < 3.3
+    g.run(20.0)
+    assert ap.mode in (PX4.AUTO_LAND,) or not ap.armed
+    assert np.hypot(*(ap.v.pos[0, :2] - ap.home[:2])) < 0.6
+
+
+@pytest.mark.parametrize(("action", "mode"), [(5, PX4.AUTO_LOITER), (4, PX4.AUTO_LAND)])
+def test_px4_setpoint_loss_takes_the_offboard_loss_action_set(action, mode):
+    g = booted("px4")
+    g.send(M.MAVLink_param_set_message(1, 1, b"COM_OBL_RC_ACT", action_float(action), 6))
+    hover(g, 4.0)
+    t_last = _lose_setpoints(g)
+    assert g.sim.autopilots[0].mode == mode
+    g.run(8.0)
     hb = g.heartbeat()
-    assert hb.custom_mode in (PX4.POSCTL, PX4.AUTO_LOITER)
-    assert arm_flagged(hb)
-    track = lpn(g, t_last + 4.0)
-    assert all(math.hypot(m.vx, m.vy) < 0.05 for m in track), "holding"
-    assert max(m.x for m in track) - min(m.x for m in track) < 0.05
-    assert all(abs(m.z + 4.0) < 0.2 for m in track)
-    # it does not go back to OFFBOARD by itself when setpoints return
-    stream(g, sp, 2.0)
-    assert g.sim.autopilots[0].mode != PX4.OFFBOARD
+    assert hb.custom_mode == mode
+    if mode == PX4.AUTO_LOITER:
+        assert arm_flagged(hb)
+        track = lpn(g, t_last + 6.0)
+        assert all(math.hypot(m.vx, m.vy) < 0.1 for m in track), "holding (SIH creeps)"
+        assert max(m.x for m in track) - min(m.x for m in track) < 0.15
+        assert all(abs(m.z + 4.0) < 0.2 for m in track)
+        # it does not go back to OFFBOARD by itself when setpoints return
+        stream(g, target(vel=(1.0, 0.0, 0.0)), 2.0)
+        assert g.sim.autopilots[0].mode != PX4.OFFBOARD
+
+
+def action_float(value: int) -> float:
+    """An INT32 parameter value as PX4 carries it in PARAM_SET's float (its bytes)."""
+    return struct.unpack("<f", struct.pack("<i", value))[0]
 
 
 @pytest.mark.parametrize(("param7", "altitude"), [(HOME_AMSL + 4.0, 4.0), (NAN, 2.5)])
@@ -394,13 +428,25 @@ def test_px4_offboard_setpoints_take_off_from_the_ground():
 
 
 # ---- both: setpoints ----------------------------------------------------------------------------
+def assert_flies_velocity(g: Gcs, m: Message, expected: tuple[float, float, float]) -> None:
+    """ArduCopter reaches a velocity setpoint within seconds; PX4 SIH's velocity loop fights
+    its airframe's drag with a slow integrator and is at 75-90 % of a horizontal setpoint a
+    few seconds in (real SIH: 1.48 m/s of 2 after 2 s, 1.66 after 4 s), vertical on target."""
+    if isinstance(g.sim.autopilots[0], PX4):
+        for got, want in ((m.vx, expected[0]), (m.vy, expected[1])):
+            assert abs(got - 0.82 * want) <= 0.08 * abs(want) + 0.05, (got, want)
+        assert m.vz == pytest.approx(expected[2], abs=0.05)
+    else:
+        assert (m.vx, m.vy, m.vz) == pytest.approx(expected, abs=0.05)
+
+
 def test_velocity_only_setpoint(flavour):
     g = booted(flavour)
     hover(g)
     t0 = g.t
     stream(g, target(vel=(1.0, 1.0, -0.5)), 4.0)
     m = lpn(g)[-1]
-    assert (m.vx, m.vy, m.vz) == pytest.approx((1.0, 1.0, -0.5), abs=0.05)
+    assert_flies_velocity(g, m, (1.0, 1.0, -0.5))
     assert boot_s(m) - t0 > 3.5
 
 
@@ -491,8 +537,7 @@ def test_setpoint_frames(flavour, frame, mask, pos, vel, expect_pos, expect_vel)
     else:
         assert (echo.vx, echo.vy, echo.vz) == pytest.approx(expect_vel, abs=1e-6)
         stream(g, sp, 4.0)
-        m = lpn(g)[-1]
-        assert (m.vx, m.vy, m.vz) == pytest.approx(expect_vel, abs=0.05)
+        assert_flies_velocity(g, lpn(g)[-1], expect_vel)
 
 
 @pytest.mark.parametrize(
@@ -537,9 +582,9 @@ def test_nan_in_ignored_fields_is_fine(flavour):
     hover(g)
     sp = target(vel=(0.0, 1.0, 0.0), pos=(NAN, NAN, NAN), acc=(NAN, NAN, NAN), yaw=NAN)
     rejected = g.sim.autopilots[0].setpoints_rejected
-    stream(g, sp, 3.0)
+    stream(g, sp, 4.0)
     assert g.sim.autopilots[0].setpoints_rejected == rejected
-    assert lpn(g)[-1].vy == pytest.approx(1.0, abs=0.05)
+    assert_flies_velocity(g, lpn(g)[-1], (0.0, 1.0, 0.0))
 
 
 # ---- both: origin, duplicate commands -----------------------------------------------------------
@@ -587,6 +632,7 @@ def test_same_command_resent_with_confirmation_is_acked_each_time_and_acted_on_o
         )
         g.run(0.5)
     assert [a.result for a in acks] == [ACCEPTED] * 4
+    g.run(4.0)  # past the spool-up: climbing
     # acting again would have failed: it is no longer on the ground
     assert g.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN, p7).result == FAILED
     # a requested message is sent once however often the request is resent

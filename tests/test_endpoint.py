@@ -82,7 +82,7 @@ def fly(g: Gcs, altitude: float = 4.0) -> None:
     assert g.command(M.MAV_CMD_DO_SET_MODE, 1, ArduCopter.GUIDED).result == ACCEPTED
     assert g.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ACCEPTED
     assert g.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, altitude).result == ACCEPTED
-    g.run(6.0)
+    g.run(9.0)  # SITL: spool-up 2.8 s, then the climb
 
 
 # ---- byte level ---------------------------------------------------------------------------------
@@ -149,7 +149,7 @@ def test_px4_heartbeat_fields():
     hb = g.heartbeat()
     assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 1)
     assert (hb.type, hb.autopilot) == (M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4)
-    assert hb.custom_mode == PX4.POSCTL and hb.system_status == M.MAV_STATE_STANDBY
+    assert hb.custom_mode == PX4.AUTO_LOITER and hb.system_status == M.MAV_STATE_STANDBY
     assert hb.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
     g.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
@@ -516,7 +516,7 @@ def test_global_position_is_consistent_with_the_origin_and_local_position(flavou
     g.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, index=1)
     p7 = 3.0 if flavour == "ardupilot" else DEFAULT_REFERENCE.alt + 3.0
     g.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN, p7, index=1)
-    g.run(5.0)
+    g.run(9.0)
     sp = M.MAVLink_set_position_target_local_ned_message(
         0, 2, 1, M.MAV_FRAME_LOCAL_NED, VEL_ONLY, 0, 0, 0, 1.5, -1.0, 0, 0, 0, 0, 0, 0
     )
@@ -798,7 +798,8 @@ def test_nan_and_absurd_command_params_never_raise_and_are_acked(flavour):
         else:
             msg = M.MAVLink_command_long_message(1, 1, command, 0, *params)
         acks = of_type(g.send(msg), "COMMAND_ACK")
-        assert len(acks) == 1 and acks[0].command == command
+        twice = flavour == "px4" and command == M.MAV_CMD_DO_SET_MODE
+        assert len(acks) == (2 if twice else 1) and acks[-1].command == command
         g.run(0.01)
 
     check()

@@ -18,7 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gcs.fleet import MAX_POSITION, MAX_SPEED, REBOOT_JUMP, Fleet, VehicleState
+from gcs.fleet import MAX_LATE, MAX_POSITION, MAX_SPEED, REBOOT_JUMP, Fleet, VehicleState
 from mission import geo
 from mission.geo import Geodetic
 from mission.loader import load_mission
@@ -436,8 +436,35 @@ def test_fresh_needs_a_recent_position_and_a_known_origin() -> None:
     fleet.handle(wire(heartbeat(), 2), now=11.0)
     fleet.handle(wire(attitude(0.1), 2), now=11.0)
     assert not state.fresh(11.0, 0.5)
+    sims[1].t_ms += 950  # its clock ran on with the GCS's
     fleet.handle(sims[1].at(TRUTH[1]), now=11.0)
     assert state.fresh(11.0, 0.5)
+
+
+def test_samples_are_placed_when_they_were_taken() -> None:
+    """Datagrams that arrive late or in a bunch are put back at the instant the vehicle took
+    them (its time_boot_ms on the lower envelope of the delays), within MAX_LATE."""
+    fleet = Fleet(make_mission())
+    fleet.handle(wire(gps_origin(REF), 2), now=0.0)
+    state = fleet.vehicles[2]
+    for k in range(20):  # 20 Hz, 10 ms in transit
+        fleet.handle(wire(local_position(1000 + 50 * k, (0, 0, -3)), 2), now=100.01 + 0.05 * k)
+    assert state.sample_at == pytest.approx(100.96)
+    # three samples held up and delivered together 0.2 s late
+    for k in range(20, 23):
+        fleet.handle(wire(local_position(1000 + 50 * k, (0, 0, -3)), 2), now=101.31)
+        assert state.sample_at == pytest.approx(100.01 + 0.05 * k, abs=0.02)
+    assert state.age(101.31) == pytest.approx(0.2, abs=0.02)
+    assert state.fresh(101.31, 0.5)
+    # a vehicle clock 3 % slower than the GCS's is followed, not taken for growing delays
+    for k in range(23, 223):
+        fleet.handle(
+            wire(local_position(1000 + 50 * k, (0, 0, -3)), 2), now=101.31 + 0.0515 * (k - 22)
+        )
+    assert state.age(101.31 + 0.0515 * 200) < 0.02
+    # a sample can be no older than MAX_LATE
+    fleet.handle(wire(local_position(1000 + 50 * 223, (0, 0, -3)), 2), now=200.0)
+    assert state.age(200.0) == pytest.approx(MAX_LATE)
 
 
 def test_reordered_and_duplicate_positions_are_ignored() -> None:

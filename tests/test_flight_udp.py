@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 from conftest import assert_paper_figures
 
-from mission.loader import load_mission
 from flights.run import fly_offline
+from mission.loader import load_mission
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = str(ROOT / "mission" / "paper_table3.yaml")

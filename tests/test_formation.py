@@ -192,16 +192,81 @@ def test_integrator_is_bounded():
         P, forward=Gains(0.05, 0.5), lateral=Gains(0.05, 0.5), max_speed=50.0, max_accel=50.0
     )
     lp = np.array([0.0, 0.0, -3.0])
-    pos = on_slots(lp, 0.0) + np.array([1.0, 0.0, 0.0])
+    pos = on_slots(lp, 0.0) + np.array([0.4, 0.0, 0.0])  # within integrator_zone
     state = LawState()
     for k in range(2000):
         _, state = law.step(p, state, Leader(0.05 * k, lp, np.zeros(3), 0.0), followers(pos))
     assert np.allclose(np.abs(state.integral[:, 0]), p.integrator_limit)
 
 
+def test_integration_only_near_the_slot_but_unwinding_anywhere():
+    """Forming from far away winds nothing up; an integral held when the error grows
+    beyond the zone still unwinds (integrates where that reduces it)."""
+    p = replace(P, max_accel=1e3)  # no saturation to stop the integration
+    lp = np.array([0.0, 0.0, -3.0])
+    far = on_slots(lp, 0.0) - np.array([1.0, 0.0, 0.0])  # 1 m behind: error +1 m
+    near = on_slots(lp, 0.0) - np.array([0.3, 0.0, 0.0])
+    state = LawState()
+    for k in range(100):
+        _, state = law.step(p, state, Leader(0.05 * k, lp, np.zeros(3), 0.0), followers(far))
+    assert np.all(state.integral == 0.0)
+    for k in range(100, 200):
+        _, state = law.step(p, state, Leader(0.05 * k, lp, np.zeros(3), 0.0), followers(near))
+    held = state.integral.copy()
+    assert np.all(held[:, 0] > 1.0)
+    ahead = on_slots(lp, 0.0) + np.array([1.0, 0.0, 0.0])  # overshot: error -1 m
+    _, state = law.step(p, state, Leader(10.0, lp, np.zeros(3), 0.0), followers(ahead))
+    assert np.allclose(state.integral[:, 0], held[:, 0] - 0.05)
+
+
+@pytest.mark.parametrize("dist", [0.2, 1.0, 4.0, 20.0])
+def test_approach_speed_lets_a_lagging_vehicle_stop(dist):
+    """Far from its slot a follower closes no faster than v with d = v τ + v²/2a: a vehicle
+    that reacts after τ and brakes at a stops on its slot."""
+    p = replace(P, max_accel=1e3, max_speed=1e3)
+    lp = np.array([0.0, 0.0, -3.0])
+    pos = on_slots(lp, 0.0) + np.array([dist, 0.0, 0.0])
+    cmd, _ = law.step(p, LawState(), Leader(0.0, lp, np.zeros(3), 0.0), followers(pos))
+    a, tau = p.approach_accel, p.response_time
+    speed = np.linalg.norm(cmd.vel[:, :2], axis=1)
+    limit = math.sqrt((a * tau) ** 2 + 2 * a * dist) - a * tau
+    assert np.all(speed <= limit + 1e-9)
+    assert np.allclose(speed, min(limit, p.forward.kp * dist))
+    assert speed[0] * tau + speed[0] ** 2 / (2 * a) <= dist + 1e-9
+
+
+def test_a_plan_is_fed_forward_instead_of_the_measured_leader():
+    """A scripted leader's commanded motion (the plan) is what the followers are sent, so
+    they lag their commands as the leader lags its own; errors still come from telemetry."""
+    lp = np.array([0.0, 0.0, -3.0])
+    lagging = np.array([1.0, 0.0, 0.0])  # the leader has not reached its commanded 2 m/s yet
+    plan = law.LeaderPlan(np.array([2.0, 0.0, 0.0]), np.array([0.5, 0.0, 0.0]), 0.2, 0.1)
+    f = followers(on_slots(lp, 0.0))
+    cmd, _ = law.step(FREE, LawState(), Leader(0.0, lp, lagging, 0.0), f, plan)
+    r = law.rotation(0.0)
+    rj = SLOTS[:, :2] @ (r @ law.J).T
+    assert np.allclose(cmd.vel[:, :2], plan.vel[:2] + 0.2 * rj)
+    expected_acc = plan.acc[:2] + 0.1 * rj - 0.04 * (SLOTS[:, :2] @ r.T)
+    assert np.allclose(cmd.acc[:, :2], expected_acc)
+    assert np.allclose(cmd.error, 0.0)
+    measured, _ = law.step(FREE, LawState(), Leader(0.0, lp, lagging, 0.0), f)
+    assert np.allclose(measured.vel[:, :2], lagging[:2])
+
+
+def test_drag_is_fed_forward_on_the_commanded_velocity():
+    lp = np.array([0.0, 0.0, -3.0])
+    lv = np.array([2.0, 0.0, 0.0])
+    pos = on_slots(lp, 0.0)
+    drag = np.array([0.0, 0.5, 1.0, 2.0])
+    f = Followers(pos, np.tile(lv, (4, 1)), SLOTS, np.ones(4, bool), drag)
+    cmd, _ = law.step(P, LawState(), Leader(0.0, lp, lv, 0.0), f)
+    assert np.allclose(cmd.acc[:, 0], drag * cmd.vel[:, 0])
+    assert np.allclose(cmd.acc[:, 1], 0.0)
+
+
 def test_integrator_resets_when_a_follower_rejoins():
     lp = np.array([0.0, 0.0, -3.0])
-    pos = on_slots(lp, 0.0) + np.array([0.5, 0.0, 0.0])
+    pos = on_slots(lp, 0.0) + np.array([0.4, 0.0, 0.0])
     state = LawState()
     for k in range(100):
         _, state = law.step(P, state, Leader(0.05 * k, lp, np.zeros(3), 0.0), followers(pos))
@@ -210,7 +275,7 @@ def test_integrator_resets_when_a_follower_rejoins():
     cmd, state = law.step(P, state, Leader(5.0, lp, np.zeros(3), 0.0), gone)
     assert not cmd.valid[1] and np.all(cmd.vel[1] == 0.0)
     cmd, state = law.step(P, state, Leader(5.05, lp, np.zeros(3), 0.0), followers(pos))
-    assert abs(state.integral[1, 0]) <= 0.5 * 0.05  # reset: at most one step's worth
+    assert abs(state.integral[1, 0]) <= 0.4 * 0.05  # reset: at most one step's worth
     assert abs(state.integral[0, 0]) > 0.1
 
 

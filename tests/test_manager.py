@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from conftest import assert_paper_figures
 
+from flights.run import fly_offline
 from mission.loader import load_mission
 from mission.model import Segment
-from flights.run import fly_offline
 from vehicle_sim.autopilot import Options
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -21,7 +21,9 @@ def run(state, throttle, frames=("x",), steps=1000, dt=0.001):
     landed = np.zeros(n, dtype=np.bool_)
     thr = np.broadcast_to(np.asarray(throttle, dtype=float), (n, 4)).copy()
     for _ in range(steps):
-        physics.rk4_step(state, thr, alloc, P.as_array(), dt, landed)
+        physics.rk4_step(
+            state, thr, alloc, P.as_array(), physics.still_air(len(state), P), dt, landed
+        )
     return state, landed
 
 
@@ -173,11 +175,21 @@ def test_batch_equals_one_at_a_time(n, seed):
     batch = s0.copy()
     landed = np.zeros(n, dtype=np.bool_)
     for _ in range(200):
-        physics.rk4_step(batch, thr, alloc, P.as_array(), 0.001, landed)
+        physics.rk4_step(
+            batch, thr, alloc, P.as_array(), physics.still_air(len(batch), P), 0.001, landed
+        )
     for i in range(n):
         one = s0[i : i + 1].copy()
         for _ in range(200):
-            physics.rk4_step(one, thr[i : i + 1], alloc[i : i + 1], P.as_array(), 0.001, landed[:1])
+            physics.rk4_step(
+                one,
+                thr[i : i + 1],
+                alloc[i : i + 1],
+                P.as_array(),
+                physics.still_air(1, P),
+                0.001,
+                landed[:1],
+            )
         assert np.array_equal(one[0], batch[i])
 
 

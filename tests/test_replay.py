@@ -56,16 +56,18 @@ def test_offline_replay_is_deterministic_and_matches_the_golden_output(tmp_path)
 
 def test_replayed_setpoints_match_the_recorded_flight():
     # Tolerance: follower setpoints come from control cycles run on the same
-    # leader samples at the same log times, so they are identical; the
-    # leader's come from supervisor ticks, which replay can only place on the
-    # log's record times: within 0.02 m/s.
+    # leader samples at the same log times, so they are the same up to the last
+    # bit of a float32 (the log's clock starts at its first record, the flight's
+    # a frame earlier: sums of times round differently); the leader's come from
+    # supervisor ticks, which replay can only place on the log's record times:
+    # within 0.02 m/s.
     recorded = setpoints(SHORT)
     replayed = setpoints(GOLDEN)
     assert set(recorded) == set(replayed) == {1, 2, 3}
     for sysid in (2, 3):
         a, b = recorded[sysid], replayed[sysid]
         assert len(a) == len(b) > 100
-        assert np.array_equal(a[:, 1:], b[:, 1:])
+        assert np.allclose(a[:, 1:], b[:, 1:], rtol=0, atol=1e-5)
     a, b = recorded[1], replayed[1]
     assert abs(len(a) - len(b)) <= 2
     for usec, *vel in a:  # each recorded leader setpoint has a replayed one within 60 ms
@@ -296,8 +298,8 @@ def test_public_logs_replayed_over_udp_to_a_live_gcs_are_counted(log):
     paper's mission:
     nothing raises, and its odd packets show in the GCS's summary."""
 
+    from flights.fleets import free_udp_port
     from gcs.station import run_live
-    from flights.fly import free_udp_port
 
     port = free_udp_port()
     speed = 30.0

@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 from conftest import SHARED_TLOGS, needs_tlogs
 
+from flights.fleets import die_with_parent, free_udp_port
+from flights.run import fly_offline
 from gcs.replay import read_tlog
 from mission import geo
-from flights.fly import _die_with_parent, free_udp_port
 from mission.loader import load_mission
 from mission.model import Segment
-from flights.run import fly_offline
 from mission.wire import FrameDecoder
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -31,7 +31,7 @@ SPEEDUP = 10
 
 def start(*args, log=None, stdout=subprocess.DEVNULL):
     return subprocess.Popen(
-        [sys.executable, *args], cwd=ROOT, preexec_fn=_die_with_parent, text=True,
+        [sys.executable, *args], cwd=ROOT, preexec_fn=die_with_parent, text=True,
         stdout=stdout, stderr=open(log, "w") if log else subprocess.DEVNULL,
     )  # fmt: skip
 

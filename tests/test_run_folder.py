@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from flights.report import PLOTS
 from gcs.metrics import FlightMetrics
 from gcs.replay import read_tlog
 from mission import geo
 from mission.loader import load_mission
 from mission.model import DEFAULT_REFERENCE
-from flights.report import PLOTS
 from mission.wire import FrameDecoder
 
 ROOT = Path(__file__).resolve().parent.parent

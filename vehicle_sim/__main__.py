@@ -174,7 +174,10 @@ def main(argv: list[str] | None = None) -> int:
             connect or parse_connection("udpout:127.0.0.1:14550"),
         )
     sim = Simulator(
-        specs, reference, options=Options(estimate_delay=args.estimate_delay), epoch=time.time()
+        specs,
+        reference,
+        options=Options(estimate_delay=args.estimate_delay, speedup=args.speedup),
+        epoch=time.time(),
     )
     links = sorted({str(s.connection) for s in specs})
     print(

@@ -34,6 +34,7 @@ from vehicle_sim.vehicles import Vehicles
 
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 DENIED = mavlink.MAV_RESULT_DENIED
+TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
 FAILED = mavlink.MAV_RESULT_FAILED
 UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
 
@@ -128,8 +129,9 @@ class Options:
     #: ArduCopter only: seconds after boot at which the initial flight mode
     #: (STABILIZE) is applied, overriding a mode set before (0: never).
     mode_override_time: float = 3.0
-    #: PX4 only: seconds of setpoint streaming needed before OFFBOARD.
-    offboard_prestream: float = 1.0
+    #: The simulation's speedup. PX4's SITL start-up script sets COM_OF_LOSS_T to it
+    #: (1 s of setpoint loss per unit of speedup, in flight seconds); ours does the same.
+    speedup: float = 1.0
 
 
 @dataclass
@@ -140,6 +142,8 @@ class _Flight:
     armed_at: float = 0.0
     taking_off: bool = False
     takeoff_z: float = 0.0  # world NED z target
+    takeoff_at: float = 0.0  # when the climb was asked for, s
+    takeoff_ground: float = 0.0  # world NED z it climbs from
     landing: bool = False
     landed_since: float | None = 0.0
     hold_pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -152,6 +156,14 @@ class Autopilot:
 
     flavour = ""
     mav_autopilot = 0
+    #: Linear drag of the airframe the real stack's simulator flies, 1/s (physics.py).
+    airframe_drag = 0.0013
+    #: A takeoff climbs after this many seconds (motor spool-up, the stack's own ramp) on
+    #: a target that rises from the ground with this acceleration (m/s²) up to this
+    #: vertical speed (m/s), and slows down at the same rate to stop at the altitude.
+    takeoff_delay = 0.0
+    takeoff_accel = 1.5
+    takeoff_speed = 2.5
 
     def __init__(
         self,
@@ -176,6 +188,7 @@ class Autopilot:
         self.options = options or Options()
         self.control_params = control_params or self.default_control_params()
         vehicles.set_control_params(index, self.control_params)
+        vehicles.set_drag(index, self.airframe_drag)
         self.flight = _Flight()
         self.flight.hold_pos = self.home.copy()
         self.flight.hold_yaw = self.yaw
@@ -187,9 +200,6 @@ class Autopilot:
         self.mode = self.initial_mode()
         self.setpoints_received = 0
         self.setpoints_rejected = 0
-        # the current uninterrupted setpoint stream (gaps <= 0.5 s): first and last arrival
-        self._stream_start = -math.inf
-        self._stream_last = -math.inf
 
     # ---- flavour hooks -------------------------------------------------
     def default_control_params(self) -> ControlParams:
@@ -338,6 +348,8 @@ class Autopilot:
         f.taking_off = True
         f.landing = False
         f.takeoff_z = self.home[2] - altitude
+        f.takeoff_at = t
+        f.takeoff_ground = float(self.v.pos[self.i, 2])
         f.hold_pos = self.v.pos[self.i].copy()
         f.hold_pos[2] = f.takeoff_z
         f.setpoint = None
@@ -448,25 +460,20 @@ class Autopilot:
             ),
         )
         self.setpoints_received += 1
-        if t - self._stream_last > 0.5:
-            self._stream_start = t
-        self._stream_last = t
         if self.flight.taking_off:
             self.flight.taking_off = False  # a new guided target ends the takeoff
         return True
-
-    def streamed_for(self, t: float) -> float:
-        """How long setpoints have streamed without a gap over 0.5 s, up to t (0 if stopped)."""
-        if t - self._stream_last > 0.5:
-            return 0.0
-        return self._stream_last - self._stream_start
 
     def setpoint_stale(self, t: float) -> bool:
         """Whether the current setpoint has timed out (flavour rule)."""
         return False
 
-    def update_setpoint_watchdog(self, t: float) -> None:
-        """Flavour hook run every frame before the controller row is written."""
+    def moving_target(self, sp: Setpoint, t: float) -> np.ndarray | None:
+        """Where a setpoint's position target is at ``t`` (flavour rule), world NED."""
+        return sp.pos
+
+    def update_setpoint_watchdog(self, t: float, dt: float) -> None:
+        """Flavour hook run every frame (``dt`` s) before the controller row is written."""
 
     # ---- the frame update -------------------------------------------------------
     def update(self, t: float, dt: float) -> None:
@@ -476,7 +483,7 @@ class Autopilot:
             self.origin_locked = True
             self.events.append(OriginSet())
             self.text(mavlink.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS")
-        self.update_setpoint_watchdog(t)
+        self.update_setpoint_watchdog(t, dt)
         f = self.flight
         landed = self.landed
         if f.armed:
@@ -531,9 +538,8 @@ class Autopilot:
             behaviour = "takeoff"
         elif f.landing:
             behaviour = "land"
-        wants_air = behaviour in ("takeoff",) or (
-            behaviour == "guided" and self.can_leave_ground_on_setpoints()
-        )
+        climbing = behaviour == "takeoff" and t - f.takeoff_at >= self.takeoff_delay
+        wants_air = climbing or (behaviour == "guided" and self.can_leave_ground_on_setpoints())
         if landed and not wants_air:
             mode[i] = bits | C.ARMED
             row[C.SP_POS] = self.v.pos[i]
@@ -544,15 +550,21 @@ class Autopilot:
         row[C.SP_ACC] = 0.0
         row[C.SP_YAW] = f.hold_yaw
         if behaviour == "takeoff":
+            climbed, rate, accel = self._takeoff_profile(
+                t - f.takeoff_at - self.takeoff_delay, f.takeoff_ground - f.takeoff_z
+            )
             row[C.SP_POS] = f.hold_pos
+            row[2] = f.takeoff_ground - climbed
             row[C.SP_VEL] = 0.0
+            row[5] = -rate
+            row[8] = -accel
             bits |= C.POS_Z
         elif behaviour == "land":
             row[C.SP_VEL] = (0.0, 0.0, self.land_speed())
             row[C.SP_POS] = f.hold_pos
             bits |= C.POS_XY
         elif behaviour == "guided" and f.setpoint is not None and not self.setpoint_stale(t):
-            bits |= self._write_setpoint(f.setpoint, row, dt)
+            bits |= self._write_setpoint(f.setpoint, row, t, dt)
         elif self.hold_by_position:  # hold, manual (no sticks), guided without a setpoint
             row[C.SP_POS] = f.hold_pos
             row[C.SP_VEL] = 0.0
@@ -565,11 +577,30 @@ class Autopilot:
         """Whether setpoints alone can lift the vehicle off (PX4 offboard: yes)."""
         return False
 
-    def _write_setpoint(self, sp: Setpoint, row: np.ndarray, dt: float) -> int:
+    def _takeoff_profile(self, tau: float, height: float) -> tuple[float, float, float]:
+        """Height (m), climb rate (m/s) and its acceleration (m/s²) of the rising takeoff
+        target ``tau`` s into a climb of ``height`` m: a trapezoid (or triangle) of
+        takeoff_accel and takeoff_speed."""
+        a = self.takeoff_accel
+        v = min(self.takeoff_speed, math.sqrt(a * max(height, 0.0)))
+        if tau <= 0.0 or v <= 0.0:
+            return 0.0, 0.0, 0.0
+        t_ramp = v / a
+        total = 2.0 * t_ramp + (height - v * t_ramp) / v
+        if tau >= total:
+            return height, 0.0, 0.0
+        if tau < t_ramp:
+            return 0.5 * a * tau * tau, a * tau, a
+        left = total - tau
+        if left < t_ramp:
+            return height - 0.5 * a * left * left, a * left, -a
+        return 0.5 * v * t_ramp + v * (tau - t_ramp), v, 0.0
+
+    def _write_setpoint(self, sp: Setpoint, row: np.ndarray, t: float, dt: float) -> int:
         bits = 0
         vel = sp.vel if sp.vel is not None else np.zeros(3)
         if sp.pos is not None:
-            row[C.SP_POS] = sp.pos
+            row[C.SP_POS] = self.moving_target(sp, t)
             bits |= C.POS_XY | C.POS_Z
         elif sp.vel is None and sp.acc is not None:
             # acceleration only: integrate it into the velocity target
@@ -629,10 +660,24 @@ class ArduCopter(Autopilot):
     _NEEDS_POSITION = (4, 5, 16, 17)
     land_mode = LAND
     takeoff_mode = setpoint_mode = GUIDED  # NAV_TAKEOFF climbs in GUIDED
+    # Measured on ArduCopter SITL 4.7 (bench/fidelity.py): its "quad" airframe, a climb
+    # that starts about 2.8 s after NAV_TAKEOFF (spool-up) and reaches 3 m 6 s after it
+    airframe_drag = 0.15
+    takeoff_delay = 2.8
+    takeoff_accel = 0.8
+    takeoff_speed = 2.4
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self._override_done = self.options.mode_override_time <= 0
+
+    def default_control_params(self) -> ControlParams:
+        # GUIDED velocity control as measured on SITL: jerk/acceleration-limited shaping,
+        # the position controller on the shaped target, PSC_VELXY_P 2 / I 1, attitude
+        # input shaping (bench/fidelity.py fits them to the real step response)
+        return ControlParams(
+            pos_kp_xy=1.0, vel_kp_xy=2.0, vel_ki_xy=1.0, accel_tc=0.05, jerk_max_xy=4.0
+        )
 
     def default_params(self) -> dict[str, Param]:
         i16 = mavlink.MAV_PARAM_TYPE_INT16
@@ -694,9 +739,27 @@ class ArduCopter(Autopilot):
         sp = self.flight.setpoint
         if sp is None:
             return True
-        if sp.pos is not None:
-            return False  # position targets do not time out
+        if sp.pos is not None and sp.vel is None and sp.acc is None:
+            return False  # a position target alone does not time out
         return t - sp.t > self.params["GUID_TIMEOUT"].value
+
+    def update_setpoint_watchdog(self, t: float, dt: float) -> None:
+        # GUID_TIMEOUT over a velocity or position + velocity target: brake to a hover
+        # and stay in GUIDED (the target is dropped, as ArduCopter zeroes it)
+        sp = self.flight.setpoint
+        if (
+            sp is not None
+            and self.mode == self.GUIDED
+            and not self.flight.taking_off
+            and self.setpoint_stale(t)
+        ):
+            self.hold_here()
+
+    def moving_target(self, sp: Setpoint, t: float) -> np.ndarray | None:
+        # ArduCopter moves a position + velocity target on at its velocity
+        if sp.pos is None or sp.vel is None:
+            return sp.pos
+        return sp.pos + sp.vel * (t - sp.t)
 
     def takeoff(self, t: float, altitude: float) -> int:
         if self.mode != self.GUIDED:
@@ -748,17 +811,32 @@ def px4_mode(main: int, sub: int = 0) -> int:
 
 
 class PX4(Autopilot):
-    """PX4 1.14 as a GCS meets it: OFFBOARD needs a setpoint stream and fails safe to hold."""
+    """PX4 as a GCS meets it (measured on PX4 v1.17-dev SIH, bench/fidelity.py).
+
+    Boots in AUTO.LOITER; OFFBOARD is accepted once a setpoint younger than
+    COM_OF_LOSS_T has arrived; when setpoints stop it keeps the last one for
+    COM_OF_LOSS_T, then takes the offboard-loss action COM_OBL_RC_ACT (with no
+    RC, position mode is unavailable and the default 0 ends in Return: it flies
+    home at about 3 m/s and lands; 4 lands, 5 holds). Its velocity loop and the
+    SIH airframe's drag give the slow creep of a real PX4 SIH velocity step.
+    """
 
     flavour = "px4"
     mav_autopilot = mavlink.MAV_AUTOPILOT_PX4
     hold_by_position = True
+    airframe_drag = 1.0  # SIH_KDV 1 N/(m/s) on SIH_MASS 1 kg
+    takeoff_delay = 3.3  # AUTO.TAKEOFF's spool-up and MPC_TKO_RAMP_T
+    takeoff_accel = 1.0
+    takeoff_speed = 0.75
+    #: Return mode's horizontal speed, m/s.
+    return_speed = 3.0
 
     MANUAL = px4_mode(1)
     ALTCTL = px4_mode(2)
     POSCTL = px4_mode(3)
     AUTO_TAKEOFF = px4_mode(4, 2)
     AUTO_LOITER = px4_mode(4, 3)
+    AUTO_RTL = px4_mode(4, 5)
     AUTO_LAND = px4_mode(4, 6)
     OFFBOARD = px4_mode(6)
     STABILIZED = px4_mode(7)
@@ -768,6 +846,7 @@ class PX4(Autopilot):
         POSCTL: "POSCTL",
         AUTO_TAKEOFF: "AUTO.TAKEOFF",
         AUTO_LOITER: "AUTO.LOITER",
+        AUTO_RTL: "AUTO.RTL",
         AUTO_LAND: "AUTO.LAND",
         OFFBOARD: "OFFBOARD",
         STABILIZED: "STABILIZED",
@@ -778,28 +857,38 @@ class PX4(Autopilot):
         ALTCTL: "hold",
         POSCTL: "hold",
         AUTO_LOITER: "hold",
+        AUTO_RTL: "return",
         AUTO_TAKEOFF: "takeoff",
         AUTO_LAND: "land",
         OFFBOARD: "guided",
     }
-    _NEEDS_POSITION = (POSCTL, AUTO_LOITER, AUTO_TAKEOFF, AUTO_LAND, OFFBOARD)
+    _NEEDS_POSITION = (POSCTL, AUTO_LOITER, AUTO_RTL, AUTO_TAKEOFF, AUTO_LAND, OFFBOARD)
+    #: COM_OBL_RC_ACT -> the mode it ends in with no RC (position, altitude and
+    #: stabilized modes need sticks, so PX4 falls back to Return).
+    _OFFBOARD_LOSS: ClassVar[dict[int, int]] = {
+        0: AUTO_RTL, 1: AUTO_RTL, 2: AUTO_RTL, 3: AUTO_RTL, 4: AUTO_LAND, 5: AUTO_LOITER,
+    }  # fmt: skip
     land_mode = AUTO_LAND
     takeoff_mode = AUTO_TAKEOFF
     setpoint_mode = OFFBOARD
     keeps_setpoints_on_entry = True
 
     def default_control_params(self) -> ControlParams:
-        # offboard velocity setpoints go straight into the velocity loop
+        # offboard velocity setpoints go straight into PX4's velocity PID (MPC_XY_VEL_P_ACC
+        # 1.8, _I_ACC 0.4, _D_ACC 0.2, integrating always; MPC_XY_P 0.95; MPC_Z_VEL_P_ACC
+        # 4, _I_ACC 2), no shaping
         return ControlParams(
-            jerk_max_xy=0.0, jerk_max_z=0.0, accel_max_xy=3.0, speed_max_up=3.0, speed_max_down=1.0
-        )
+            pos_kp_xy=0.95, vel_kp_xy=1.8, vel_ki_xy=0.4, vel_kd_xy=0.2, vel_i_zone=1.0e9,
+            vel_i_max=10.0, vel_kp_z=4.0, vel_ki_z=2.0, accel_tc=0.1, jerk_max_xy=0.0,
+            jerk_max_z=0.0, accel_max_xy=3.0, speed_max_up=3.0, speed_max_down=1.5,
+        )  # fmt: skip
 
     def default_params(self) -> dict[str, Param]:
         i32 = mavlink.MAV_PARAM_TYPE_INT32
         cp = self.control_params
         return {
             "MAV_SYS_ID": Param(self.sysid, i32, writable=False),
-            "COM_OF_LOSS_T": Param(1.0),
+            "COM_OF_LOSS_T": Param(1.0 * self.options.speedup),
             "COM_OBL_RC_ACT": Param(0, i32),
             "COM_DISARM_PRFLT": Param(10.0),
             "COM_DISARM_LAND": Param(2.0),
@@ -812,7 +901,7 @@ class PX4(Autopilot):
         }
 
     def initial_mode(self) -> int:
-        return self.POSCTL
+        return self.AUTO_LOITER
 
     def prearm_failure(self, t: float) -> str | None:
         if not self.estimate_ready:
@@ -826,8 +915,9 @@ class PX4(Autopilot):
         return self._BEHAVIOUR[self.mode]
 
     def offboard_signal(self, t: float) -> bool:
-        """Whether setpoints have streamed at >= 2 Hz for about offboard_prestream s up to t."""
-        return self.streamed_for(t) >= 0.9 * self.options.offboard_prestream
+        """Whether a setpoint younger than COM_OF_LOSS_T has arrived."""
+        sp = self.flight.setpoint
+        return sp is not None and t - sp.t <= self.params["COM_OF_LOSS_T"].value
 
     def set_mode(self, t: float, custom_mode: int) -> int:
         if custom_mode not in self.MODES:
@@ -841,7 +931,7 @@ class PX4(Autopilot):
             self.text(
                 mavlink.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available"
             )
-            return DENIED
+            return TEMPORARILY_REJECTED
         if custom_mode == self.AUTO_TAKEOFF:
             return self.takeoff(t, self.params["MIS_TAKEOFF_ALT"].value)
         self._enter(t, custom_mode)
@@ -857,13 +947,37 @@ class PX4(Autopilot):
         super().takeoff_complete(t)
         self._enter(t, self.AUTO_LOITER)
 
-    def update_setpoint_watchdog(self, t: float) -> None:
+    def update_setpoint_watchdog(self, t: float, dt: float) -> None:
+        if self.mode == self.AUTO_RTL:
+            self._return_home(t, dt)
+            return
         if self.mode != self.OFFBOARD:
             return
         sp = self.flight.setpoint
         if sp is None or t - sp.t > self.params["COM_OF_LOSS_T"].value:
+            action = int(self.params["COM_OBL_RC_ACT"].value)
             self.text(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe activated: no offboard")
-            self._enter(t, self.POSCTL)
+            if action in (6, 7):
+                self._disarm(t, "Failsafe: disarming")
+                return
+            self._enter(t, self._OFFBOARD_LOSS.get(action, self.AUTO_RTL))
+            if self.mode == self.AUTO_RTL:
+                self._return_home(t, dt)
+
+    def _return_home(self, t: float, dt: float) -> None:
+        """Return: a hold point that moves towards home at return_speed, then land there."""
+        f = self.flight
+        pos = self.v.pos[self.i]
+        home = self.home[:2]
+        gap = home - f.hold_pos[:2]
+        dist = float(np.hypot(*gap))
+        step = self.return_speed * dt
+        if dist > step:
+            f.hold_pos[:2] += gap * (step / dist)
+        else:
+            f.hold_pos[:2] = home
+            if float(np.hypot(*(pos[:2] - home))) < 0.5:
+                self._enter(t, self.AUTO_LAND)
 
     def can_leave_ground_on_setpoints(self) -> bool:
         sp = self.flight.setpoint

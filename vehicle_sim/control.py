@@ -16,9 +16,13 @@ One control step per physics step, per vehicle::
   straight in (PX4 offboard velocity control).
 * **Position setpoints** use a square-root controller (linear near the
   target, constant deceleration far away) limited to the flavour's speeds.
-* **Velocity PI** in the world frame produces an acceleration command;
-  the integrator only runs on small errors (so a step does not wind it up)
-  and horizontal acceleration is limited by the tilt limit.
+* **Velocity PID** in the world frame produces an acceleration command:
+  P and I on the velocity error (the integrator only runs on errors smaller
+  than ``vel_i_zone``, so a step does not wind it up), D on the measured
+  acceleration (PX4's MPC_XY_VEL_D_ACC), plus the feedforward; the horizontal
+  command then passes a first-order lag of ``accel_tc`` (the attitude input
+  shaping that ArduCopter's ATC_INPUT_TC adds, and the slower attitude
+  response of PX4's SIH airframe) and is limited by the tilt limit.
 * **Attitude**: the desired body z axis is along the thrust vector, the
   heading from the yaw reference; the error quaternion gives body-rate
   commands; a P rate loop with ω × Jω compensation gives torques.
@@ -59,7 +63,12 @@ M_AREF = slice(3, 6)
 M_PREF = slice(6, 9)
 M_VINT = slice(9, 12)
 M_YAW = 12
-MEMORY_SIZE = 13
+M_AFILT = slice(13, 15)  # horizontal acceleration command after the accel_tc lag
+M_VPREV = slice(15, 17)  # horizontal velocity at the previous step (for D)
+M_VDOT = slice(17, 19)  # filtered horizontal acceleration (for D)
+MEMORY_SIZE = 19
+#: Time constant of the measured-acceleration filter of the D term (PX4: MPC_VELD_LP 5 Hz), s.
+VDOT_TC = 1.0 / (2.0 * math.pi * 5.0)
 
 
 @dataclass(frozen=True)
@@ -74,6 +83,8 @@ class ControlParams:
     vel_ki_z: float = 2.0  # 1/s²
     vel_i_max: float = 2.0  # m/s², integrator limit per axis
     vel_i_zone: float = 0.3  # m/s, integrate only errors smaller than this (anti-windup)
+    vel_kd_xy: float = 0.0  # s, D on the measured horizontal acceleration
+    accel_tc: float = 0.0  # s, lag of the horizontal acceleration command (0: none)
     att_kp_rp: float = 8.0  # 1/s, roll/pitch attitude
     att_kp_yaw: float = 3.0  # 1/s
     rate_kp_rp: float = 24.0  # 1/s, roll/pitch rate
@@ -103,6 +114,7 @@ C_POS_KP_XY, C_POS_KP_Z = _I["pos_kp_xy"], _I["pos_kp_z"]
 C_VEL_KP_XY, C_VEL_KI_XY = _I["vel_kp_xy"], _I["vel_ki_xy"]
 C_VEL_KP_Z, C_VEL_KI_Z, C_VEL_I_MAX = _I["vel_kp_z"], _I["vel_ki_z"], _I["vel_i_max"]
 C_VEL_I_ZONE = _I["vel_i_zone"]
+C_VEL_KD_XY, C_ACCEL_TC = _I["vel_kd_xy"], _I["accel_tc"]
 C_ATT_KP_RP, C_ATT_KP_YAW = _I["att_kp_rp"], _I["att_kp_yaw"]
 C_RATE_KP_RP, C_RATE_KP_YAW = _I["rate_kp_rp"], _I["rate_kp_yaw"]
 C_RATE_MAX_RP, C_RATE_MAX_YAW = _I["rate_max_rp"], _I["rate_max_yaw"]
@@ -198,6 +210,10 @@ def control_step(state, sp, mode, memory, c, qp, mixer, dt, throttle):
                 2.0 * (s[6] * s[9] + s[7] * s[8]), 1.0 - 2.0 * (s[8] * s[8] + s[9] * s[9])
             )
             mem[M_YAW] = yaw_now if md & YAW_RATE != 0 else sp[i, SP_YAW]
+            for k in range(2):
+                mem[13 + k] = 0.0
+                mem[15 + k] = s[3 + k]
+                mem[17 + k] = 0.0
             mode[i] = md & ~RESET_REF
         if md & ARMED == 0:
             for k in range(4):
@@ -272,6 +288,15 @@ def control_step(state, sp, mode, memory, c, qp, mixer, dt, throttle):
             if abs(e) < ci[C_VEL_I_ZONE]:
                 mem[9 + k] = min(max(mem[9 + k] + ki * e * dt, -imax), imax)
             acmd[k] = aff[k] + kp * e + mem[9 + k]
+        tc = ci[C_ACCEL_TC]
+        for k in range(2):
+            raw = (s[3 + k] - mem[15 + k]) / dt
+            mem[15 + k] = s[3 + k]
+            mem[17 + k] += (raw - mem[17 + k]) * dt / (VDOT_TC + dt)
+            acmd[k] -= ci[C_VEL_KD_XY] * mem[17 + k]
+            if tc > 0.0:
+                mem[13 + k] += (acmd[k] - mem[13 + k]) * dt / (tc + dt)
+                acmd[k] = mem[13 + k]
         a_lim = g * math.tan(ci[C_TILT_MAX])
         acmd[0], acmd[1] = _clamp_norm2(acmd[0], acmd[1], a_lim)
 

@@ -445,7 +445,7 @@ class Endpoint:
                     return
         result = self._command(msg, msg.command, params, t)
         self._recent.append(_RecentCommand(key, t, result))
-        self._ack(msg, msg.command, result)
+        self._answer(msg, msg.command, result)
 
     def _on_command_int(self, msg: Message, t: float) -> None:
         if msg.command == mavlink.MAV_CMD_NAV_TAKEOFF:
@@ -461,7 +461,14 @@ class Endpoint:
         else:
             params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
             result = self._command(msg, msg.command, params, t)
-        self._ack(msg, msg.command, result)
+        self._answer(msg, msg.command, result)
+
+    def _answer(self, msg: Message, command: int, result: int) -> None:
+        """COMMAND_ACK with the result; PX4 answers a mode change twice (ACCEPTED at once,
+        then the result), as real PX4 does."""
+        if isinstance(self.ap, PX4) and command == mavlink.MAV_CMD_DO_SET_MODE:
+            self._ack(msg, command, ACCEPTED)
+        self._ack(msg, command, result)
 
     def _home_amsl(self) -> float:
         return self.reference.alt - float(self.ap.home[2])

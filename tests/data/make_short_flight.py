@@ -11,9 +11,9 @@ the GCS is meant to change its commands, and say so in the commit.
 
 from pathlib import Path
 
+from flights.run import fly_offline
 from gcs.replay import replay_offline
 from mission.loader import load_mission
-from flights.run import fly_offline
 from vehicle_sim.autopilot import Options
 
 HERE = Path(__file__).resolve().parent

@@ -1,0 +1,383 @@
+"""The vehicles of a live flight: our simulator, or one real SITL instance per mission vehicle.
+
+A ``Fleet`` starts the vehicles a mission names and tells the GCS where to
+listen (``links``); ``stop`` ends them, by pid, and waits. Three kinds:
+
+* ``sim``: ``python -m vehicle_sim --mission M`` (all vehicles in one process);
+* ``arducopter-sitl``: ArduPilot's own SITL copter (``arducopter``), one
+  instance per vehicle, each with its own working directory, ``-I`` instance,
+  ``--sysid``, and ``--home`` on the ground below its mission ``start``, all
+  sending MAVLink to one GCS UDP port from their own sockets;
+* ``px4-sih``: PX4 SITL with its SIH quadrotor (``px4``), one instance per
+  vehicle, ``MAV_SYS_ID`` from the mission, home at its start, each sending
+  on its offboard/API link (UDP 14540 + instance) to the GCS.
+
+The real stacks are found from ``$ARDUCOPTER_SITL`` / ``$PX4_SITL``, else in
+``../shared/sitl`` / ``../shared/px4`` beside this checkout (or the
+workplace's ``/work/shared``); they are never copied into the project.
+``StackNotFound`` says where it looked.
+
+Instance numbers fix the ports a stack binds. Inside a private network
+namespace (flights/netns.py) nothing else is there; outside one, instance
+numbers are chosen whose ports (and PX4 lock files, which live in ``/tmp``
+whatever the namespace) are free. ``Environment`` carries the disturbances
+a stack can simulate (ArduPilot's SIM_WIND_*; PX4 SIH has no wind model).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mission import geo
+from mission.model import DEFAULT_REFERENCE, Mission, Vehicle
+
+ROOT = Path(__file__).resolve().parent.parent
+KINDS = ("sim", "arducopter-sitl", "px4-sih")
+#: Seconds a stopped instance gets to exit after SIGTERM before it is killed.
+STOP_GRACE = 5.0
+#: PX4's offboard/API link sends to UDP 14540 + instance (14549 from instance 10 on).
+PX4_API_PORT = 14540
+
+
+class StackNotFound(FileNotFoundError):
+    """A real flight stack's binary is not on this machine."""
+
+
+@dataclass(frozen=True)
+class Environment:
+    """Disturbances for the simulated world: wind (ArduPilot SITL only) and GPS noise.
+
+    ``wind_speed`` m/s blowing from ``wind_direction`` degrees, with
+    ``turbulence`` (ArduPilot's SIM_WIND_TURB, m/s) and the same wind at every
+    height (SIM_WIND_T 1: the default profile gives almost none near the ground).
+    """
+
+    wind_speed: float = 0.0
+    wind_direction: float = 0.0
+    turbulence: float = 0.0
+    gps_noise: float = 0.0
+
+    @property
+    def calm(self) -> bool:
+        return self == Environment()
+
+    def arducopter_params(self) -> dict[str, float]:
+        if self.calm:
+            return {}
+        return {
+            "SIM_WIND_SPD": self.wind_speed,
+            "SIM_WIND_DIR": self.wind_direction,
+            "SIM_WIND_TURB": self.turbulence,
+            "SIM_WIND_T": 1,
+            "SIM_GPS1_NOISE": self.gps_noise,
+        }
+
+
+def _shared_candidates(env: str, *rel: str) -> list[Path]:
+    out = [Path(os.environ[env])] if os.environ.get(env) else []
+    out += [ROOT.parent.joinpath("shared", *rel), Path("/work/shared").joinpath(*rel)]
+    return out
+
+
+def find_arducopter() -> Path:
+    """ArduCopter SITL: ``$ARDUCOPTER_SITL``, else ``../shared/sitl/arducopter``."""
+    return _find("ArduCopter SITL", "ARDUCOPTER_SITL", ("sitl", "arducopter"))
+
+
+def find_px4() -> Path:
+    """PX4 SITL (SIH build): ``$PX4_SITL``, else ``../shared/px4/bin/px4``."""
+    return _find("PX4 SITL", "PX4_SITL", ("px4", "bin", "px4"))
+
+
+def _find(what: str, env: str, rel: tuple[str, ...]) -> Path:
+    tried = _shared_candidates(env, *rel)
+    for path in tried:
+        if path.is_file() and os.access(path, os.X_OK):
+            return path.resolve()
+    raise StackNotFound(
+        f"{what} not found: set ${env}, or put it at ../shared/{'/'.join(rel)} "
+        f"(looked at {', '.join(str(p) for p in tried)})"
+    )
+
+
+def home_of(mission: Mission, vehicle: Vehicle) -> tuple[float, float, float]:
+    """Where a real instance boots: lat, lon (deg), alt (m AMSL) on the ground below its start."""
+    reference = mission.reference or DEFAULT_REFERENCE
+    north, east = (vehicle.start[0], vehicle.start[1]) if vehicle.start else (0.0, 0.0)
+    lat, lon, alt = geo.geodetic_of(reference, np.array([north, east, 0.0]))
+    return float(lat), float(lon), float(alt)
+
+
+def udp_port_free(port: int, host: str = "127.0.0.1") -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def tcp_port_free(port: int, host: str = "127.0.0.1") -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port on ``host`` that is free now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def _px4_lock_free(instance: int) -> bool:
+    """Whether PX4's ``/tmp/px4_lock-N`` (an fcntl lock held by a running instance) is free."""
+    path = f"/tmp/px4_lock-{instance}"
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError:
+        return False
+    try:
+        fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return False
+    else:
+        fcntl.lockf(fd, fcntl.LOCK_UN)
+        return True
+    finally:
+        os.close(fd)
+
+
+def die_with_parent() -> None:
+    """In a child: get SIGTERM when the launcher dies (Linux), and lead a new session."""
+    os.setsid()
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+class Fleet:
+    """The vehicles of a mission, started as processes; see the module docstring."""
+
+    kind = ""
+
+    def __init__(
+        self,
+        mission: Mission,
+        mission_path: str | Path,
+        *,
+        speedup: float = 1.0,
+        workdir: str | Path,
+        environment: Environment | None = None,
+        private_network: bool = False,
+    ) -> None:
+        self.mission = mission
+        self.mission_path = str(mission_path)
+        self.speedup = speedup
+        self.workdir = Path(workdir)
+        self.environment = environment or Environment()
+        self.private_network = private_network
+        self.procs: list[subprocess.Popen] = []
+        self.links: list[str] = []
+
+    def start(self) -> list[str]:
+        """Start every vehicle; returns the GCS links to listen on."""
+        raise NotImplementedError
+
+    def _spawn(self, args: list[str], cwd: Path, log: Path, env: dict | None = None):
+        cwd.mkdir(parents=True, exist_ok=True)
+        out = open(log, "w")  # noqa: SIM115 (the child owns it)
+        try:
+            proc = subprocess.Popen(
+                args, cwd=cwd, stdout=out, stderr=subprocess.STDOUT, env=env,
+                preexec_fn=die_with_parent,
+            )  # fmt: skip
+        finally:
+            out.close()
+        self.procs.append(proc)
+        return proc
+
+    def exited(self) -> list[tuple[int, int]]:
+        """(pid, status) of vehicle processes that have exited."""
+        return [(p.pid, p.returncode) for p in self.procs if p.poll() is not None]
+
+    def stop(self) -> None:
+        """SIGTERM every process (its whole session), then SIGKILL what is left; waits."""
+        for p in self.procs:
+            if p.poll() is None:
+                _signal_group(p, signal.SIGTERM)
+        deadline = time.monotonic() + STOP_GRACE
+        for p in self.procs:
+            try:
+                p.wait(max(deadline - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                _signal_group(p, signal.SIGKILL)
+                p.wait()
+            _signal_group(p, signal.SIGKILL)  # anything it left in its session
+
+
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, sig)
+
+
+class SimFleet(Fleet):
+    """All of the mission's vehicles in one ``python -m vehicle_sim`` process."""
+
+    kind = "sim"
+
+    def __init__(self, *args, flavour: str | None = None, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.flavour = flavour
+
+    def start(self) -> list[str]:
+        port = free_udp_port()
+        args = [sys.executable, "-m", "vehicle_sim", "--mission", self.mission_path,
+                "--speedup", f"{self.speedup:g}",
+                "--connect", f"udpout:127.0.0.1:{port}"]  # fmt: skip
+        if self.flavour:
+            args += ["--flavour", self.flavour]
+        path = os.pathsep.join(filter(None, (str(ROOT), os.environ.get("PYTHONPATH"))))
+        env = dict(os.environ, PYTHONPATH=path)
+        self._spawn(args, ROOT, self.workdir / "vehicles.log", env)
+        self.links = [f"udpin:127.0.0.1:{port}"]
+        return self.links
+
+
+class ArduCopterFleet(Fleet):
+    """One ArduCopter SITL per mission vehicle, all sending to one GCS UDP port."""
+
+    kind = "arducopter-sitl"
+
+    def start(self) -> list[str]:
+        binary = find_arducopter()
+        defaults = binary.parent / "copter.parm"
+        port = 14550 if self.private_network else free_udp_port()
+        instances = self._instances(len(self.mission.vehicles))
+        extra = self.environment.arducopter_params()
+        for v, instance in zip(self.mission.vehicles, instances, strict=True):
+            cwd = self.workdir / v.name
+            cwd.mkdir(parents=True, exist_ok=True)
+            parms = [str(defaults)] if defaults.is_file() else []
+            if extra:
+                (cwd / "environment.parm").write_text(
+                    "".join(f"{k} {val:g}\n" for k, val in extra.items())
+                )
+                parms.append(str(cwd / "environment.parm"))
+            lat, lon, alt = home_of(self.mission, v)
+            args = [str(binary), "--model", "quad", "--speedup", f"{self.speedup:g}",
+                    f"-I{instance}", "--sysid", str(v.sysid), "-w",
+                    "--home", f"{lat:.8f},{lon:.8f},{alt:.3f},0",
+                    "--serial0", f"udpclient:127.0.0.1:{port}"]  # fmt: skip
+            args += ["--serial1", "none:1", "--serial2", "none:1"]  # serial3 is its GPS
+            if parms:
+                args += ["--defaults", ",".join(parms)]
+            self._spawn(args, cwd, cwd / "arducopter.log")
+        self.links = [f"udpin:127.0.0.1:{port}"]
+        return self.links
+
+    def _instances(self, n: int) -> list[int]:
+        """Instance numbers whose RC-input port (UDP 5501 + 10 N) is free."""
+        if self.private_network:
+            return list(range(n))
+        out, k = [], 0
+        while len(out) < n:
+            if udp_port_free(5501 + 10 * k, "0.0.0.0"):
+                out.append(k)
+            k += 1
+        return out
+
+
+class Px4Fleet(Fleet):
+    """One PX4 SIH instance per mission vehicle, each on its offboard/API link."""
+
+    kind = "px4-sih"
+
+    def start(self) -> list[str]:
+        binary = find_px4()
+        etc = binary.parent.parent / "etc"
+        bindir = self._module_links(binary)
+        instances = self._instances(len(self.mission.vehicles))
+        ports = []
+        for v, instance in zip(self.mission.vehicles, instances, strict=True):
+            cwd = self.workdir / v.name
+            if cwd.exists():
+                shutil.rmtree(cwd)  # parameters start from the defaults every flight
+            cwd.mkdir(parents=True)
+            lat, lon, alt = home_of(self.mission, v)
+            env = dict(os.environ)
+            env.update(
+                PATH=f"{bindir}{os.pathsep}{env.get('PATH', '')}",
+                PX4_SYS_AUTOSTART="10040",
+                PX4_SIM_MODEL="sihsim_quadx",
+                PX4_HOME_LAT=f"{lat:.8f}",
+                PX4_HOME_LON=f"{lon:.8f}",
+                PX4_HOME_ALT=f"{alt:.3f}",
+                PX4_SIM_SPEED_FACTOR=f"{self.speedup:g}",
+                PX4_PARAM_MAV_SYS_ID=str(v.sysid),
+                PX4_PARAM_SDLOG_BACKEND="0",  # no ulog: disk and CPU
+            )
+            self._spawn([str(binary), "-d", "-i", str(instance), str(etc)], cwd,
+                        cwd / "px4.log", env)  # fmt: skip
+            ports.append(PX4_API_PORT + (instance if instance < 10 else 9))
+        self.links = [f"udpin:127.0.0.1:{p}" for p in dict.fromkeys(ports)]
+        return self.links
+
+    def _module_links(self, binary: Path) -> Path:
+        """A bin folder of ``px4-<module>`` links to the binary, which its start-up scripts call
+        (a copy of the shared bin/ may hold them as plain files, not links)."""
+        bindir = self.workdir / "px4-bin"
+        bindir.mkdir(parents=True, exist_ok=True)
+        for entry in binary.parent.iterdir():
+            if not entry.name.startswith("px4-"):
+                continue
+            target = binary if entry.stat().st_size < 64 and not entry.suffix else entry
+            link = bindir / entry.name
+            if link.is_symlink() or link.exists():
+                link.unlink()
+            link.symlink_to(target)
+        return bindir
+
+    def _instances(self, n: int) -> list[int]:
+        """Instance numbers with a free lock file and, outside a private network, free ports."""
+        out, k = [], 0
+        while len(out) < n:
+            ok = _px4_lock_free(k)
+            if ok and not self.private_network:
+                ports = (14580 + k, 18570 + k, 14280 + k, 13030 + k, 19450 + k,
+                         PX4_API_PORT + min(k, 9))  # fmt: skip
+                ok = all(udp_port_free(p) for p in ports)
+            if ok:
+                out.append(k)
+            k += 1
+        return out
+
+
+def make_fleet(kind: str, *args, flavour: str | None = None, **kwargs) -> Fleet:
+    """A fleet of ``kind`` (one of KINDS)."""
+    if kind == "sim":
+        return SimFleet(*args, flavour=flavour, **kwargs)
+    if kind == "arducopter-sitl":
+        return ArduCopterFleet(*args, **kwargs)
+    if kind == "px4-sih":
+        return Px4Fleet(*args, **kwargs)
+    raise ValueError(f"unknown vehicles {kind!r}: expected one of {', '.join(KINDS)}")
