@@ -15,7 +15,7 @@ Probes:
   acknowledgement, altitude (param7 NaN for PX4: MIS_TAKEOFF_ALT) and time;
 * ``velocity_step``: from a 3 m hover, a 0→2 m/s north velocity setpoint for
   8 s, then zero: 63 % time, 10–90 % rise, overshoot, peak acceleration,
-  speed after 8 s, stop distance and pull-back;
+  speed after 2 s and 8 s, stop distance and pull-back;
 * ``setpoint_loss``: 1 m/s north, then silence: how long the velocity is kept,
   what the vehicle does after (mode, speed), and the same for a moving
   position + velocity target.
@@ -304,6 +304,7 @@ def step_figures(samples: list[Sample], t0: float, t1: float, speed: float) -> d
         "rise_10_90": first(0.9) - first(0.1),
         "overshoot": float(max(np.max(vs) / speed - 1.0, 0.0)),
         "peak_accel": float(np.max(acc)),
+        "speed_after_2s": float(np.interp(t0 + 2.0, t, vn)),
         "speed_after_8s": float(np.interp(t0 + 8.0 - 1e-3, t, vn)),
         "stop_distance": float(np.max(x_stop) - stop_at),
         "pull_back": float(np.max(x_stop) - x_stop[-1]),

@@ -14,10 +14,12 @@ only:
 * **the common frame**: every vehicle's local position plus its origin's
   offset from the leader's origin, by ArduPilot's own flat-earth scaling
   (``Location::get_distance_NE``: 1e-7° of latitude is 0.011131884502 m);
-* **the slots**: the leader's course from its own reported velocity (frozen
-  below the mission's ``course_freeze_speed``, trusted again above
-  ``course_trust_speed``; at the start, its heading), slot i at
-  p_L + R(ψ) s_i, slot down added to the leader's;
+* **the slots**: the leader's course from its own reported velocity, averaged
+  over COURSE_WINDOW s around each instant (an EKF's velocity on a simulated GPS
+  is noisy sample by sample), frozen below the mission's
+  ``course_freeze_speed`` and trusted again above ``course_trust_speed`` (at
+  the start, its heading); slot i at p_L + R(ψ) s_i, slot down added to the
+  leader's;
 * **the formation phase**: from the first velocity setpoint the GCS sent to a
   follower to the end of the leader profile, cut into the profile's segments.
 
@@ -48,6 +50,8 @@ HOLD = 3.0
 GRID_RATE = 50.0
 #: Window of the lower envelope that maps vehicle time onto the tlog clock, s.
 ENVELOPE_WINDOW = 4.0
+#: The leader's velocity is averaged over this window, centred, for its course, s.
+COURSE_WINDOW = 0.5
 # SET_POSITION_TARGET_LOCAL_NED type_mask: position ignored, velocity used
 _IGNORE_POS = 0b111
 _IGNORE_VEL = 0b111 << 3
@@ -296,8 +300,14 @@ def figures(
 
 
 def _course(t: np.ndarray, lvel: np.ndarray, leader: Track, mission: Mission) -> np.ndarray:
-    """The leader's course on the grid: from its velocity, frozen when slow (hysteresis)."""
+    """The leader's course on the grid: from its velocity (averaged over COURSE_WINDOW),
+    frozen when slow (hysteresis)."""
     p = mission.formation
+    width = max(round(COURSE_WINDOW * GRID_RATE), 1)
+    kernel = np.ones(width) / width
+    lvel = np.stack(
+        [np.convolve(np.nan_to_num(lvel[:, k]), kernel, mode="same") for k in (0, 1)], axis=1
+    )
     course = np.empty(len(t))
     yaw = [y for (ty, y) in leader.yaw if ty <= t[0]]
     psi = yaw[-1] if yaw else mission.leader.heading

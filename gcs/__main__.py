@@ -31,7 +31,8 @@ def parser() -> argparse.ArgumentParser:
             "into the air the way its autopilot (ArduPilot or PX4, from its HEARTBEAT) "
             "wants, flies the followers in formation on the leader with the paper's PI + "
             "feedforward law, then holds or lands. Ctrl-C (SIGINT) or SIGTERM leave every "
-            "vehicle holding."
+            "vehicle holding. Exit status 0: the flight completed, formed and lost no "
+            "vehicle; 1 otherwise (the summary says why); 2: bad arguments or mission."
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -95,7 +96,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.summary:
         Path(args.summary).parent.mkdir(parents=True, exist_ok=True)
         Path(args.summary).write_text(json.dumps(summary, indent=2))
-    return 0 if summary["phase"] == "done" else 1
+    status, why = exit_status(summary)
+    if status:
+        print(f"gcs: {why}", file=sys.stderr)
+    return status
+
+
+def exit_status(summary: dict) -> tuple[int, str]:
+    """0 for a flight that completed, formed and lost no vehicle; else 1 and why."""
+    if summary["phase"] != "done":
+        return 1, f"the flight did not complete ({summary['phase']}: {summary['end_reason']})"
+    if summary.get("lost"):
+        return 1, f"vehicles lost during the formation: {', '.join(summary['lost'])}"
+    if summary["formation"].get("time_to_form") is None:
+        return 1, "the formation never formed"
+    return 0, "ok"
 
 
 async def _run(mission, args) -> dict:

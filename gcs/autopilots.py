@@ -7,9 +7,11 @@ the setpoint-driven mode:
 
 * **ArduCopter**: GUIDED (4) flies setpoints; takeoff by MAV_CMD_NAV_TAKEOFF
   with a relative altitude; hold is LOITER (5); LAND (9).
-* **PX4**: OFFBOARD (main mode 6) flies setpoints and is refused unless
-  setpoints have streamed for about a second; takeoff is an OFFBOARD
-  position setpoint above the vehicle; hold is AUTO.LOITER; AUTO.LAND.
+* **PX4**: OFFBOARD (main mode 6) flies setpoints and is accepted once a
+  recent setpoint has arrived (the GCS streams half a second first); its
+  offboard-loss action is set to hold (or land) before it arms; takeoff is an
+  OFFBOARD position setpoint above the vehicle; hold is AUTO.LOITER;
+  AUTO.LAND. It takes a setpoint's acceleration as pure feedforward.
 
 Messages are built here and sent by the manager; nothing here keeps state.
 """
@@ -17,7 +19,8 @@ Messages are built here and sent by the manager; nothing here keeps state.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import struct
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -70,6 +73,9 @@ class Dialect:
     #: (PX4), so the GCS adds drag × velocity to it; False: it is the derivative of the
     #: velocity target, integrated into it (ArduCopter GUIDED).
     acceleration_feedforward: bool = False
+    #: The parameter that says what the vehicle does when setpoints stop, and its values
+    #: for "hold" and "land", newest name first (empty: the autopilot has none to set).
+    loss_params: tuple[tuple[str, dict[str, int]], ...] = field(default=())
 
     def mode_name(self, custom_mode: int) -> str:
         if self.flavour == "px4":
@@ -105,9 +111,15 @@ PX4 = Dialect(
     guided=px4_custom_mode(6),
     hold=px4_custom_mode(4, 3),
     land=px4_custom_mode(4, 6),
-    prestream=1.5,
+    prestream=0.5,
     takeoff_by_command=False,
     acceleration_feedforward=True,
+    # v1.14+: COM_OBL_RC_ACT (5 Hold, 4 Land; 0 Position needs sticks, so with no RC it
+    # ends in Return); before: COM_OBL_ACT (1 Hold, 0 Land)
+    loss_params=(
+        ("COM_OBL_RC_ACT", {"hold": 5, "land": 4}),
+        ("COM_OBL_ACT", {"hold": 1, "land": 0}),
+    ),
 )
 DIALECTS = {"ardupilot": ARDUCOPTER, "px4": PX4}
 
@@ -199,6 +211,14 @@ def trajectory_setpoint(
 def position_setpoint(target: int, time_boot_ms: int, pos: np.ndarray) -> Message:
     """SET_POSITION_TARGET_LOCAL_NED with a position (the vehicle's local NED, m), yaw held."""
     return _position_target(target, time_boot_ms, IGNORE_VEL | IGNORE_ACC | IGNORE_YAW, pos=pos)
+
+
+def param_set(target: int, name: str, value: float, flavour: str) -> Message:
+    """PARAM_SET of an integer parameter (PX4 takes integers bytewise in the float field)."""
+    raw = struct.unpack("<f", struct.pack("<i", int(value)))[0] if flavour == "px4" else value
+    return mavlink.MAVLink_param_set_message(
+        target, mavlink.MAV_COMP_ID_AUTOPILOT1, name.encode(), raw, mavlink.MAV_PARAM_TYPE_INT32
+    )
 
 
 def heartbeat() -> Message:

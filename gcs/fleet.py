@@ -19,6 +19,7 @@ Non-finite or absurd telemetry is rejected and counted, never stored.
 from __future__ import annotations
 
 import math
+import struct
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
@@ -82,6 +83,8 @@ class VehicleState:
     #: Offset of the vehicle's local origin in the common frame, NED m.
     origin_offset: np.ndarray | None = None
     acks: dict[int, tuple[int, float]] = field(default_factory=dict)
+    #: Parameters it has reported (PARAM_VALUE), decoded: name -> value.
+    params: dict[str, float] = field(default_factory=dict)
     texts: deque[tuple[float, int, str]] = field(default_factory=lambda: deque(maxlen=20))
     rejected: int = 0
     #: HEARTBEATs that contradict what the vehicle said it is (rejected, counted here too).
@@ -278,10 +281,36 @@ class Fleet:
         s.acks[msg.command] = (msg.result, now)
         return True
 
+    def _param(self, s: VehicleState, msg: Message, now: float) -> bool:
+        name = (
+            msg.param_id
+            if isinstance(msg.param_id, str)
+            else msg.param_id.decode("ascii", "replace")
+        )
+        value = decode_param(msg.param_value, msg.param_type, s.flavour)
+        if not math.isfinite(value):
+            return False
+        s.params[name.rstrip("\x00")] = value
+        return True
+
     def _text(self, s: VehicleState, msg: Message, now: float) -> bool:
         text = msg.text if isinstance(msg.text, str) else msg.text.decode("utf-8", "replace")
         s.texts.append((now, msg.severity, text.rstrip("\x00")))
         return True
+
+
+_INTEGER_TYPES = (
+    mavlink.MAV_PARAM_TYPE_UINT8, mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_UINT16,
+    mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_UINT32, mavlink.MAV_PARAM_TYPE_INT32,
+)  # fmt: skip
+
+
+def decode_param(raw: float, kind: int, flavour: str | None) -> float:
+    """A PARAM_VALUE's value: PX4 carries integers bytewise in the float field (its
+    parameter protocol's byte encoding), ArduPilot as their value."""
+    if flavour == "px4" and kind in _INTEGER_TYPES:
+        return float(struct.unpack("<i", struct.pack("<f", raw))[0])
+    return float(raw)
 
 
 def _plausible(point: Geodetic) -> bool:
@@ -305,4 +334,5 @@ _HANDLERS = {
     "EXTENDED_SYS_STATE": Fleet._extended_sys_state,
     "COMMAND_ACK": Fleet._ack,
     "STATUSTEXT": Fleet._text,
+    "PARAM_VALUE": Fleet._param,
 }

@@ -154,8 +154,17 @@ def _slots(leader_pos: np.ndarray, r: np.ndarray, slots: np.ndarray) -> np.ndarr
     return out
 
 
-def _update_course(p: Formation, st: LawState, leader: Leader, dt: float) -> LawState:
-    """Course hysteresis, course rate and leader acceleration estimates."""
+def _update_course(
+    p: Formation, st: LawState, leader: Leader, dt: float, plan_rate: float | None
+) -> LawState:
+    """Course hysteresis, course rate and leader acceleration estimates.
+
+    While trusted, the course is a complementary filter of the measured one: it turns
+    at the known course rate (the plan's, else the estimate) and is pulled towards
+    the leader's velocity direction with time constant ``course_tau``, so a noisy
+    velocity (an EKF on a simulated GPS) does not swing the slots, and a steady turn
+    is followed without lag.
+    """
     v = np.asarray(leader.vel, dtype=float)
     speed = math.hypot(v[0], v[1])
     if not st.started:
@@ -182,6 +191,9 @@ def _update_course(p: Formation, st: LawState, leader: Leader, dt: float) -> Law
     course, rate, rate_acc = st.course, st.course_rate, st.course_accel
     if trusted:
         turn = wrap(math.atan2(v[1], v[0]) - st.course)
+        if st.course_trusted and dt > 0:
+            ahead = (plan_rate if plan_rate is not None else st.course_rate) * dt
+            turn = ahead + wrap(turn - ahead) * dt / (p.course_tau + dt)
         limit = p.course_max_rate * dt
         course = wrap(st.course + min(max(turn, -limit), limit))
         if st.course_trusted and dt > 0:
@@ -242,7 +254,7 @@ def step(
     if dt < 0:
         raise FormationInputError(f"leader time went backwards: {st.t} -> {leader.t}")
 
-    st = _update_course(p, st, leader, dt)
+    st = _update_course(p, st, leader, dt, plan.course_rate if plan is not None else None)
     integral = np.zeros((m, 2)) if st.integral is None else st.integral.copy()
     last_cmd = np.zeros((m, 2)) if st.last_cmd is None else st.last_cmd.copy()
     active = np.zeros(m, dtype=bool) if st.active is None else st.active

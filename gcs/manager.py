@@ -20,8 +20,10 @@ Preparation of one vehicle:
   asked) → GUIDED, confirmed from HEARTBEAT and retried (an early mode can
   be overridden) → arm, retried until its position estimate is ready → take
   off at once (it disarms itself after ~10 s on the ground) → climb → ready.
-* PX4: streams → setpoints streaming for ``prestream`` s → OFFBOARD,
-  confirmed and retried → arm → climb on a position setpoint → ready.
+* PX4: streams → its offboard-loss action set to ``gcs.setpoint_loss`` (hold
+  or land) and read back (else it would fly home when setpoints stop) →
+  setpoints streaming for ``prestream`` s → OFFBOARD, confirmed and retried →
+  arm → climb on a position setpoint → ready.
 * An ``external`` leader is only watched: streams, then ready when its
   position is known in the common frame.
 
@@ -68,6 +70,13 @@ CLIMB_DONE = 0.95
 CLIMB_TIMEOUT = 20.0
 #: After the end action is asked, give up waiting for confirmation after this long, s.
 END_TIMEOUT = 30.0
+#: A vehicle out of the GCS's hands this long during the formation (stale, disarmed, out
+#: of its guided mode) is lost: named in the summary, and the GCS exits non-zero, s.
+LOST_AFTER = 3.0
+#: Seconds between PARAM_SETs of the setpoint-loss action, and tries of one name before
+#: the next (older) name is tried.
+PARAM_RETRY = 1.0
+PARAM_TRIES = 3
 #: Samples are brought forward to the cycle time by at most this much, s.
 MAX_EXTRAPOLATION = 0.5
 
@@ -86,6 +95,7 @@ class Step(Enum):
 
     WAIT = "wait"
     STREAMS = "streams"
+    LOSS_ACTION = "loss-action"
     PRESTREAM = "prestream"
     MODE = "mode"
     ARM = "arm"
@@ -219,6 +229,7 @@ class _Task:
     target: np.ndarray | None = None  # PX4: local position setpoint while climbing/ready
     stale: bool = False
     origin_next: float = 0.0  # next GPS_GLOBAL_ORIGIN / HOME_POSITION request
+    param_tries: int = 0  # PARAM_SETs of the setpoint-loss action sent so far
 
 
 class Manager:
@@ -252,6 +263,10 @@ class Manager:
         self._leader_cmd = np.full(3, math.nan)  # last velocity sent to a scripted leader
         self._leader_start: np.ndarray | None = None  # its local position at formation start
         self._follower_out: dict[int, Message] = {}
+        self._params_out: list[Outgoing] = []  # PARAM_SETs of this tick
+        #: Vehicles lost during the formation, by name; when each one's trouble began.
+        self.lost: set[str] = set()
+        self._trouble_since: dict[int, float] = {}
         #: The last control cycle, for the record, and how many there have been.
         self.cycle: Cycle | None = None
         self.cycles = 0
@@ -267,7 +282,8 @@ class Manager:
             # yaw: the course before moving; roll and pitch: the drag estimate (gcs/drag.py)
             mavlink.MAVLINK_MSG_ID_ATTITUDE: min(rate, 10.0),
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
-            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 2.0,
+            # as often as the local position: outside tools check the flight from the tlog
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: rate,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
             # PX4 streams it at 25 Hz by default; the GCS has what it sent (0: off)
             mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 0.0,
@@ -494,7 +510,8 @@ class Manager:
                 self.commands.submit(s.sysid, ap.request_message(s.sysid, msg_id), label)
 
     def _prepare(self, now: float, setpoint_due: bool) -> list[Outgoing]:
-        out: list[Outgoing] = []
+        out: list[Outgoing] = self._params_out
+        self._params_out = []
         ready = True
         for s in self.fleet.vehicles.values():
             task = self.tasks[s.sysid]
@@ -534,6 +551,14 @@ class Manager:
             self._set_step(s, task, Step.STREAMS, now)
         elif step == Step.STREAMS:
             if not self.commands.busy(s.sysid):
+                if d.loss_params:
+                    self._set_step(s, task, Step.LOSS_ACTION, now)
+                else:
+                    self._set_step(
+                        s, task, Step.MODE if d.takeoff_by_command else Step.PRESTREAM, now
+                    )
+        elif step == Step.LOSS_ACTION:
+            if self._loss_action_set(s, task, d, now):
                 self._set_step(s, task, Step.MODE if d.takeoff_by_command else Step.PRESTREAM, now)
         elif step == Step.PRESTREAM:
             # PX4 needs setpoints streaming before OFFBOARD: hold where it stands
@@ -602,6 +627,33 @@ class Manager:
                 log.warning("%s (%d) left %s", s.name, s.sysid, d.mode_name(d.guided))
                 self._set_step(s, task, Step.MODE, now)
 
+    def _loss_action_set(self, s: VehicleState, task: _Task, d: ap.Dialect, now: float) -> bool:
+        """Whether the vehicle has confirmed its setpoint-loss action (PARAM_VALUE read back);
+        until then a PARAM_SET goes out every PARAM_RETRY s, trying the older name after
+        PARAM_TRIES. A vehicle whose action cannot be confirmed is never armed: losing the
+        GCS would send it home across the others."""
+        action = self.gcs.setpoint_loss
+        for name, values in d.loss_params:
+            if s.params.get(name) == values[action]:
+                log.info("%s (%d): setpoint loss -> %s (%s = %d)", s.name, s.sysid, action,
+                         name, values[action])  # fmt: skip
+                return True
+        if now >= task.next_try:
+            task.next_try = now + PARAM_RETRY
+            if task.param_tries == PARAM_TRIES * len(d.loss_params):
+                log.error(
+                    "%s (%d): cannot set its setpoint-loss action (%s not confirmed); it will "
+                    "not be armed", s.name, s.sysid, " or ".join(n for n, _ in d.loss_params),
+                )  # fmt: skip
+            name, values = d.loss_params[
+                min(task.param_tries // PARAM_TRIES, len(d.loss_params) - 1)
+            ]
+            task.param_tries += 1
+            self._params_out.append(
+                (s.sysid, ap.param_set(s.sysid, name, values[action], d.flavour))
+            )
+        return False
+
     def _climbed(self, s: VehicleState, task: _Task) -> bool:
         if s.local_pos is None or task.ground_z is None:
             return False
@@ -618,6 +670,7 @@ class Manager:
             return self._end(now, True)
         out: list[Outgoing] = []
         leader = self.fleet.leader
+        self._watch_for_losses(now)
         if not setpoint_due:
             return out
         ms = self._ms(now)
@@ -643,6 +696,25 @@ class Manager:
             # leader telemetry slower than the setpoint rate: keep the followers' stream alive
             out += [(sysid, msg) for sysid, msg in self._follower_out.items()]
         return out
+
+    def _watch_for_losses(self, now: float) -> None:
+        """Name a vehicle lost once it has been out of the GCS's hands for LOST_AFTER s."""
+        for s in self.fleet.vehicles.values():
+            commanded = not (self.external_leader and s.vehicle.is_leader)
+            ok = s.fresh(now, self.gcs.stale_timeout) and (
+                not commanded or (s.armed and self._in_guided(s))
+            )
+            if ok:
+                self._trouble_since.pop(s.sysid, None)
+                continue
+            since = self._trouble_since.setdefault(s.sysid, now)
+            if now - since >= LOST_AFTER and s.name not in self.lost:
+                self.lost.add(s.name)
+                log.warning(
+                    "%s (%d) lost: %s for %.1f s", s.name, s.sysid,
+                    "no telemetry" if not s.fresh(now, self.gcs.stale_timeout)
+                    else "not armed in its guided mode", now - since,
+                )  # fmt: skip
 
     def _hold_altitude(self, s: VehicleState) -> float:
         """Vertical speed that keeps a vehicle at its takeoff altitude, m/s (NED, down +)."""
@@ -721,6 +793,7 @@ class Manager:
             "phase": self.phase.value,
             "end_reason": self.end_reason,
             "formation": self.metrics.summary(),
+            "lost": sorted(self.lost),
             "vehicles": {
                 s.name: {
                     "sysid": s.sysid,
@@ -728,6 +801,7 @@ class Manager:
                     "rejected": s.rejected,
                     "suspect_heartbeats": s.suspect_heartbeats,
                     "position_updates": s.position_updates,
+                    "drag": round(s.drag.k, 3),
                 }
                 for s in self.fleet.vehicles.values()
             },

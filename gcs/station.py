@@ -187,6 +187,8 @@ def format_summary(summary: dict) -> str:
             f"(bad crc {c['bad_crc']}, unknown id {c['unknown_id']}, truncated {c['truncated']}, "
             f"rejected {c['rejected']}), garbage bytes {c['garbage_bytes']}"
         )
+    if summary.get("lost"):
+        lines.append(f"lost during the formation: {', '.join(summary['lost'])}")
     if summary.get("strangers"):
         lines.append(f"systems not in the mission: {summary['strangers']}")
     return "\n".join(lines)

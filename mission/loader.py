@@ -32,6 +32,7 @@ from mission.connection import ConnectionStringError, parse_connection
 from mission.geo import Geodetic
 from mission.model import (
     END_ACTIONS,
+    LOSS_ACTIONS,
     FLAVOURS,
     FRAMES,
     ROLES,
@@ -84,7 +85,9 @@ _SEGMENT_KEYS = {
     "accelerate": ("type", "duration", "forward", "right", "label"),
     "turn": ("type", "duration", "rate", "radius", "direction", "ramp", "label"),
 }
-_GCS_KEYS = ("links", "sysid", "rate", "telemetry_rate", "stale_timeout", "connect_timeout")
+_GCS_KEYS = (
+    "links", "sysid", "rate", "telemetry_rate", "stale_timeout", "connect_timeout", "setpoint_loss",
+)  # fmt: skip
 
 #: Leader speeds below this are "stopped" for the profile checks, m/s.
 
@@ -972,4 +975,5 @@ def _gcs(top: _Map) -> Gcs:
         telemetry_rate=telemetry_rate,
         stale_timeout=stale_timeout,
         connect_timeout=m.read("connect_timeout", _num(ge=0, unit="s"), d.connect_timeout),
+        setpoint_loss=m.read("setpoint_loss", _choice(LOSS_ACTIONS), d.setpoint_loss),
     )

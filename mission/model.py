@@ -29,6 +29,7 @@ FLAVOURS = ("ardupilot", "px4")
 FRAMES = ("x", "+")
 SEGMENT_KINDS = ("hold", "constant", "accelerate", "turn")
 END_ACTIONS = ("hold", "land")
+LOSS_ACTIONS = ("hold", "land")
 YAW_MODES = ("hold", "course")
 
 #: Default geodetic reference when a mission gives none: ArduPilot SITL's
@@ -96,7 +97,7 @@ class Formation:
     #: A follower far from its slot closes in no faster than a vehicle that reacts after
     #: ``response_time`` s and then brakes at ``approach_accel`` m/s² can stop from.
     approach_accel: float = 2.0
-    response_time: float = 0.3
+    response_time: float = 0.7
     #: Vertical speed command limit, m/s.
     max_climb: float = 1.5
     #: Anti-windup: limit on each integrated error, m·s.
@@ -113,6 +114,9 @@ class Formation:
     course_max_rate: float = math.radians(45.0)
     #: Time constant of the course-rate and acceleration estimates, s.
     estimate_tau: float = 0.15
+    #: The course follows the leader's velocity direction with this time constant,
+    #: turning at the known course rate in between (a complementary filter), s.
+    course_tau: float = 0.3
     #: Send the slot's acceleration as SET_POSITION_TARGET acceleration
     #: feedforward (DESIGN law item 7).
     accel_feedforward: bool = True
@@ -186,6 +190,10 @@ class Gcs:
     stale_timeout: float = 0.5
     #: Give up waiting for mission vehicles after this long, s (0: wait forever).
     connect_timeout: float = 120.0
+    #: What a vehicle does by itself when its setpoints stop ("hold" or "land"): set at
+    #: bring-up where the autopilot makes it a parameter (PX4's offboard-loss action,
+    #: which is Return otherwise); ArduCopter always brakes and holds in GUIDED.
+    setpoint_loss: str = "hold"
 
 
 @dataclass(frozen=True)

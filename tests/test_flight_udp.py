@@ -17,6 +17,7 @@ import pytest
 from conftest import assert_paper_figures
 
 from flights.run import fly_offline
+from flights.tlog_figures import figures
 from mission.loader import load_mission
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -66,6 +67,29 @@ def test_paper_formation_over_udp(tmp_path, flavour):
             assert a["peak"] == pytest.approx(b["peak"], abs=0.15), a["label"]
     sep = f["min_separation"]["distance"]
     assert sep == pytest.approx(offline["min_separation"]["distance"], abs=0.1)
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_a_cpu_hog_beside_the_flight_changes_neither_the_flight_nor_its_figures(tmp_path, flavour):
+    """Two busy processes (one per core) beside vehicles and GCS: datagrams arrive late and
+    in bunches, the simulator catches up in bursts. The GCS places every sample at the
+    instant the vehicle took it, so its own figures still agree with the tlog's
+    (recomputed from telemetry alone) and the paper's figures hold."""
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        summary, _ = fly(tmp_path, "--flavour", flavour, "--tlog", str(tmp_path / "gcs.tlog"))
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
+    assert_paper_figures(summary["formation"])
+    theirs = figures(tmp_path / "gcs.tlog", load_mission(PAPER))
+    mine = {p["segment"]: p for p in summary["formation"]["phases"]}
+    for p in theirs["phases"]:
+        for key in ("rms", "peak"):
+            if p[key] is not None and mine[p["segment"]][key] is not None:
+                assert abs(p[key] - mine[p["segment"]][key]) <= 0.03, (p, mine[p["segment"]])
+    assert theirs["time_to_form"] == pytest.approx(summary["formation"]["time_to_form"], abs=0.3)
 
 
 def children(pid):

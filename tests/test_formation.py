@@ -13,7 +13,8 @@ from gcs.formation import Followers, FormationInputError, LawState, Leader
 from mission.model import Formation, Gains
 
 P = Formation()
-FREE = replace(P, course_max_rate=100.0)  # the paper's law: the course followed at once
+#: the paper's law: the course followed at once (no rate limit, no filter)
+FREE = replace(P, course_max_rate=100.0, course_tau=0.0)
 SLOTS = np.array([[-1.0, -1.0, 0.0], [-2.0, -2.0, 0.0], [-1.0, 1.0, 0.0], [-2.0, 2.0, 0.0]])
 
 
@@ -392,6 +393,7 @@ def test_lead_time_predicts_everyone_so_a_steady_formation_is_unchanged():
 
 def test_the_formation_frame_turns_no_faster_than_its_limit():
     """A hand-flown leader reversing at once swings the slots at course_max_rate, not at once."""
+    P = replace(Formation(), course_tau=0.0)
     lp = np.array([0.0, 0.0, -3.0])
     state = LawState()
     cmd, state = law.step(
@@ -406,3 +408,30 @@ def test_the_formation_frame_turns_no_faster_than_its_limit():
     assert steps.max() <= P.course_max_rate * 0.05 + 1e-12
     assert courses[-1] == pytest.approx(math.atan2(0.1, -3.0), abs=1e-9)  # got there
     assert abs(cmd.course_rate) < 0.05  # and stopped turning
+
+
+def test_the_course_filter_follows_a_turn_without_lag_and_smooths_a_noisy_velocity():
+    """A leader in a steady right turn whose reported velocity direction is noisy (an EKF's,
+    sample by sample): with the plan's course rate fed in, the course is the true one on
+    average (no lag) and several times steadier than the raw direction."""
+    rng = np.random.default_rng(3)
+    speed, omega = 2.5, math.radians(12)
+    state = LawState()
+    errors, raw = [], []
+    for k in range(600):
+        t = 0.05 * k
+        psi = omega * t
+        noisy = psi + rng.normal(0.0, 0.1)
+        lv = speed * np.array([math.cos(noisy), math.sin(noisy), 0.0])
+        plan = law.LeaderPlan(speed * np.array([math.cos(psi), math.sin(psi), 0.0]),
+                              np.zeros(3), omega, 0.0)  # fmt: skip
+        lp = np.array([0.0, 0.0, -3.0])
+        cmd, state = law.step(
+            replace(P, course_tau=0.5), state, Leader(t, lp, lv, 0.0),
+            followers(on_slots(lp, psi)), plan,
+        )  # fmt: skip
+        if k > 100:
+            errors.append(law.wrap(cmd.course - psi))
+            raw.append(noisy - psi)
+    assert abs(np.mean(errors)) < 0.01  # no lag
+    assert np.std(errors) < np.std(raw) / 3

@@ -14,9 +14,11 @@ import pytest
 from conftest import assert_paper_figures
 
 from flights.run import fly_offline
+from gcs.__main__ import exit_status
 from mission.loader import load_mission
 from mission.model import Segment
-from vehicle_sim.autopilot import Options
+from mission.wire import mavlink
+from vehicle_sim.autopilot import Options, Param
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = load_mission(ROOT / "mission" / "paper_table3.yaml")
@@ -93,9 +95,54 @@ def test_px4_offboard_comes_after_streamed_setpoints_and_before_arming():
     fly_offline(short(seconds=2.0), flavour="px4", on_frame=rec)
     first_offboard = next(r["t"] for r in rec.rows if GUIDED["px4"] in r["modes"])
     first_armed = next(r["t"] for r in rec.rows if any(r["armed"]))
-    # the simulator refuses OFFBOARD without ~1 s of setpoints: that it was
-    # entered at all shows the pre-stream; arming follows it
+    # PX4 refuses OFFBOARD without a recent setpoint: that it was entered at all
+    # shows the pre-stream; arming follows it
     assert first_offboard < first_armed
+
+
+@pytest.mark.parametrize(("action", "value"), [("hold", 5), ("land", 4)])
+def test_px4_offboard_loss_action_is_set_and_read_back_before_arming(action, value):
+    """Real PX4 with no RC goes to Return when setpoints stop (it would fly every follower
+    home across the others): the GCS sets COM_OBL_RC_ACT and waits for it to read back."""
+    mission = short(seconds=2.0, gcs=replace(PAPER.gcs, setpoint_loss=action))
+    values = []
+
+    def watch(sim, station):
+        values.append((any(ap.armed for ap in sim.autopilots),
+                       [ap.params["COM_OBL_RC_ACT"].value for ap in sim.autopilots]))  # fmt: skip
+
+    result = fly_offline(mission, flavour="px4", on_frame=watch)
+    assert result.summary["phase"] == "done"
+    assert all(v == [value] * 5 for armed, v in values if armed)
+    assert values[0][1] == [0] * 5  # PX4's default before the GCS set it
+
+
+def test_an_older_px4_gets_com_obl_act_and_one_with_neither_is_never_armed(caplog):
+    """PX4 before v1.14 knows only COM_OBL_ACT (1 is hold), tried after COM_OBL_RC_ACT; a
+    vehicle that confirms neither is left disarmed, and the GCS says why."""
+
+    def older(sim):
+        for i, ap in enumerate(sim.autopilots):
+            if ap.params.pop("COM_OBL_RC_ACT", None) is not None and i != 1:
+                ap.params["COM_OBL_ACT"] = Param(0, mavlink.MAV_PARAM_TYPE_INT32)
+
+    rec = Recorder()
+    result = fly_offline(
+        short(seconds=2.0), flavour="px4", on_frame=lambda sim, st: (older(sim), rec(sim, st)),
+        limit=40.0,
+    )  # fmt: skip
+    assert result.station.manager.formation_start is None  # never all ready
+    sim = result.simulator
+    assert [ap.params.get("COM_OBL_ACT", Param(None)).value for ap in sim.autopilots] == [
+        1,
+        None,
+        1,
+        1,
+        1,
+    ]
+    assert not any(r["armed"][1] for r in rec.rows), "no loss action, no arming"
+    assert any(r["armed"][0] for r in rec.rows)
+    assert any("cannot set its setpoint-loss action" in m for m in caplog.messages)
 
 
 def test_arducopter_mode_overridden_after_boot_is_set_again():
@@ -154,13 +201,34 @@ def test_follower_drop_out_is_reported_held_and_rejoins(caplog):
         return not (sysid == 2 and t_rel is not None and gap[0] <= t_rel < gap[1])
 
     with caplog.at_level("INFO", logger="gcs.manager"):
-        fly_offline(short(seconds=25.0), on_frame=rec, keep=keep)
+        result = fly_offline(short(seconds=25.0), on_frame=rec, keep=keep)
     assert "follower1 (2) is stale" in caplog.text and "follower1 (2) rejoined" in caplog.text
+    assert result.summary["lost"] == []  # 2.5 s stale: under LOST_AFTER
     for row in rec.between(gap[0] + 0.6, gap[1]):
         assert np.allclose(row["setpoint_vel"][1], 0.0)  # held while unseen
         assert not np.allclose(row["setpoint_vel"][2], 0.0)  # the others fly on
     assert not np.allclose(rec.at(gap[1] + 0.5)["setpoint_vel"][1], 0.0)  # commanded again
     assert rec.at(gap[1] + 8.0)["errors"][0] < 0.3
+
+
+def test_a_vehicle_out_of_hand_for_3_s_is_lost_and_the_gcs_fails():
+    rec = Recorder()
+
+    def keep(t, sysid, frame):
+        t_rel = rec.rows[-1]["t_rel"] if rec.rows else None
+        return not (sysid == 3 and t_rel is not None and t_rel >= 6.0)
+
+    result = fly_offline(short(seconds=15.0), on_frame=rec, keep=keep)
+    assert result.summary["lost"] == ["follower2"]
+    status, why = exit_status(result.summary)
+    assert status == 1 and "follower2" in why
+    assert exit_status(fly_offline(short(seconds=15.0)).summary) == (0, "ok")
+
+
+def test_a_formation_that_never_forms_fails_the_gcs():
+    summary = fly_offline(short(seconds=1.5)).summary  # too short to form (held 3 s)
+    assert summary["phase"] == "done" and summary["formation"]["time_to_form"] is None
+    assert exit_status(summary) == (1, "the formation never formed")
 
 
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])

@@ -58,19 +58,26 @@ def test_replayed_setpoints_match_the_recorded_flight():
     # Tolerance: follower setpoints come from control cycles run on the same
     # leader samples at the same log times, so they are the same up to the last
     # bit of a float32 (the log's clock starts at its first record, the flight's
-    # a frame earlier: sums of times round differently); the leader's come from
-    # supervisor ticks, which replay can only place on the log's record times:
-    # within 0.02 m/s.
+    # a frame earlier: sums of times round differently). The zero-velocity
+    # setpoints of the end (until the hold mode is confirmed) and the leader's
+    # come from supervisor ticks, which replay can only place on the log's
+    # record times: one more or less at the end, the leader's within 0.02 m/s.
     recorded = setpoints(SHORT)
     replayed = setpoints(GOLDEN)
     assert set(recorded) == set(replayed) == {1, 2, 3}
     for sysid in (2, 3):
         a, b = recorded[sysid], replayed[sysid]
-        assert len(a) == len(b) > 100
-        assert np.allclose(a[:, 1:], b[:, 1:], rtol=0, atol=1e-5)
+        assert abs(len(a) - len(b)) <= 1 and len(a) > 100
+        flying = int(np.flatnonzero(np.any(a[:, 1:] != 0.0, axis=1))[-1]) + 1
+        assert np.allclose(a[:flying, 1:], b[:flying, 1:], rtol=0, atol=1e-5)
+        assert np.all(b[flying:, 1:] == 0.0)
     a, b = recorded[1], replayed[1]
     assert abs(len(a) - len(b)) <= 2
+    # the profile's end: a tick either side of it commands motion or the stop
+    end = a[int(np.flatnonzero(np.all(a[:, 1:] == 0.0, axis=1) & (a[:, 0] > a[10, 0]))[0]), 0]
     for usec, *vel in a:  # each recorded leader setpoint has a replayed one within 60 ms
+        if abs(usec - end) <= 60_000:
+            continue
         k = int(np.argmin(np.abs(b[:, 0] - usec)))
         assert abs(b[k, 0] - usec) <= 60_000
         assert np.abs(b[k, 1:] - vel).max() <= 0.02

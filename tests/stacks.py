@@ -1,0 +1,223 @@
+"""Helpers for the tests that fly the real stacks (tests/test_real_stacks.py).
+
+A flight is ``python -m flights.fly MISSION --vehicles KIND``, exactly what a user
+runs: one real ArduCopter SITL or PX4 SIH instance per mission vehicle, on a
+private loopback when the tests run as root. Its figures are recomputed from the
+tlog alone (flights/tlog_figures.py), never taken from the GCS's own summary.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import yaml
+
+from flights.fleets import StackNotFound, find_arducopter, find_px4
+from flights.tlog_figures import figures
+from mission.loader import load_mission
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "mission" / "paper_table3.yaml"
+FOLLOW_PROFILE = ROOT / "mission" / "ardupilot_follow_profile.yaml"
+#: The phases of the paper's profile flown in a straight line.
+STRAIGHT = ("uniform", "accelerate forward", "decelerate", "hold")
+
+
+def _missing(find) -> str | None:
+    try:
+        find()
+    except StackNotFound as err:
+        return str(err)
+    return None
+
+
+ARDUCOPTER_MISSING = _missing(find_arducopter)
+PX4_MISSING = _missing(find_px4)
+needs_arducopter = pytest.mark.skipif(
+    ARDUCOPTER_MISSING is not None, reason=ARDUCOPTER_MISSING or ""
+)
+needs_px4 = pytest.mark.skipif(PX4_MISSING is not None, reason=PX4_MISSING or "")
+
+
+@dataclass
+class Flight:
+    """A finished flight: the GCS's summary, the figures from its tlog, its output."""
+
+    summary: dict
+    figures: dict
+    status: int
+    output: str
+    folder: Path
+
+    @property
+    def gcs_log(self) -> str:
+        """The GCS's log lines (stderr)."""
+        for path in (self.folder / "logs" / "gcs.log", self.folder / "gcs.log"):
+            if path.exists():
+                return path.read_text()
+        raise AssertionError(f"no gcs.log in {self.folder}")
+
+    def phase(self, label: str) -> list[dict]:
+        return [p for p in self.figures["phases"] if p["label"] == label]
+
+    def worst(self, labels: tuple[str, ...], key: str) -> float:
+        values = [p[key] for p in self.figures["phases"] if p["label"] in labels]
+        assert values and all(v is not None for v in values), (labels, key, values)
+        return max(values)
+
+
+def fly(
+    folder: Path, kind: str, mission: Path, speedup: float, *extra: str, timeout: float = 360.0
+) -> Flight:
+    """Fly ``mission`` on ``kind`` vehicles; every file of the flight goes in ``folder``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    tlog, summary = folder / "gcs.tlog", folder / "summary.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "flights.fly", str(mission), "--vehicles", kind,
+         "--speedup", f"{speedup:g}", "--quiet", "--tlog", str(tlog), "--summary", str(summary),
+         "--logs", str(folder / "logs"), *extra],
+        cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+    )  # fmt: skip
+    output = proc.stdout[-4000:] + proc.stderr[-4000:]
+    assert summary.exists(), f"no summary ({proc.returncode}): {output}"
+    return Flight(
+        json.loads(summary.read_text()),
+        figures(tlog, load_mission(mission)),
+        proc.returncode,
+        output,
+        folder,
+    )
+
+
+def demo(runs: Path, kind: str, speedup: float, *extra: str, timeout: float = 360.0) -> Flight:
+    """``scripts/demo --vehicles KIND`` (python -m flights.demo): the paper's flight and its
+    run folder under ``runs``."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "flights.demo", "--vehicles", kind, "--speedup", f"{speedup:g}",
+         "--runs", str(runs), *extra],
+        cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+    )  # fmt: skip
+    output = proc.stdout[-4000:] + proc.stderr[-4000:]
+    run = (runs / "latest").resolve()
+    assert (run / "summary.json").exists(), f"no run folder ({proc.returncode}): {output}"
+    return Flight(
+        json.loads((run / "summary.json").read_text()),
+        figures(run / "gcs.tlog", load_mission(PAPER)),
+        proc.returncode,
+        output,
+        run,
+    )
+
+
+def variant(path: Path, out: Path, *, ramp: float | None = None, **formation) -> Path:
+    """A copy of a mission file with its turns' ``ramp`` and formation keys changed."""
+    data = yaml.safe_load(path.read_text())
+    if ramp is not None:
+        for segment in data["leader"]["segments"]:
+            if segment["type"] == "turn":
+                segment["ramp"] = ramp
+    data.setdefault("formation", {}).update(formation)
+    out.write_text(yaml.safe_dump(data, sort_keys=False))
+    return out
+
+
+def assert_agrees_with_the_tlog(flight: Flight, tolerance: float = 0.03) -> None:
+    """The GCS's own per-phase RMS and peak agree with the tlog's within ``tolerance`` m."""
+    mine = {p["segment"]: p for p in flight.summary["formation"]["phases"]}
+    for theirs in flight.figures["phases"]:
+        p = mine.get(theirs["segment"])
+        assert p is not None, theirs["label"]
+        for key in ("rms", "peak", "rms_all"):
+            if p[key] is None or theirs[key] is None:
+                continue  # formed in this phase by one count and not yet by the other
+            assert abs(p[key] - theirs[key]) <= tolerance, (theirs["label"], key, p, theirs)
+
+
+def gcs_dies(kind: str, mission: Path, speedup: float, workdir: Path, listen: float = 10.0) -> dict:
+    """Fly ``mission`` on real ``kind`` vehicles, SIGKILL the GCS 4 s into the formation,
+    then listen where it listened for ``listen`` flight seconds: every vehicle's flight
+    modes seen (custom_mode, in order) and how far it moved, m. Run in a process of its
+    own (it enters a private network namespace as root): ``python -c`` below."""
+    import os
+    import signal
+    import socket
+    import time
+
+    import numpy as np
+
+    from flights import netns
+    from flights.fleets import make_fleet
+    from mission.wire import FrameDecoder
+
+    if netns.can_unshare():
+        netns.enter_private_loopback()
+    m = load_mission(mission)
+    fleet = make_fleet(kind, m, mission, speedup=speedup, workdir=workdir,
+                       private_network=netns.can_unshare())  # fmt: skip
+    try:
+        links = fleet.start()
+        args = [sys.executable, "-m", "gcs", str(mission), "--speedup", f"{speedup:g}", "--quiet"]
+        for link in links:
+            args += ["--listen", link]
+        gcs = subprocess.Popen(args, cwd=ROOT, stderr=subprocess.PIPE, text=True)
+        for line in gcs.stderr:
+            if "phase formation" in line:
+                break
+        time.sleep(4.0 / speedup)
+        os.kill(gcs.pid, signal.SIGKILL)
+        gcs.wait()
+        socks = []
+        for link in links:
+            host, port = link.split(":")[1], int(link.split(":")[2])
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind((host, port))
+            s.setblocking(False)
+            socks.append(s)
+        decoder = FrameDecoder()
+        modes: dict[int, list[int]] = {}
+        first: dict[int, np.ndarray] = {}
+        last: dict[int, np.ndarray] = {}
+        end = time.monotonic() + listen / speedup
+        while time.monotonic() < end:
+            for s in socks:
+                try:
+                    data = s.recv(65536)
+                except BlockingIOError:
+                    continue
+                for msg, _ in decoder.feed(data):
+                    sysid = msg.get_srcSystem()
+                    if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1:
+                        seen = modes.setdefault(sysid, [])
+                        if not seen or seen[-1] != msg.custom_mode:
+                            seen.append(msg.custom_mode)
+                    elif msg.get_type() == "LOCAL_POSITION_NED":
+                        here = np.array([msg.x, msg.y])
+                        first.setdefault(sysid, here)
+                        last[sysid] = here
+            time.sleep(0.005)
+        return {
+            "modes": {str(k): v for k, v in modes.items()},
+            "moved": {str(k): float(np.linalg.norm(last[k] - first[k])) for k in last},
+        }
+    finally:
+        fleet.stop()
+
+
+def run_gcs_dies(kind: str, mission: Path, speedup: float, workdir: Path) -> dict:
+    """``gcs_dies`` in a process of its own; returns what it saw."""
+    here = str(Path(__file__).parent)
+    code = (
+        f"import json, sys; sys.path.insert(0, {here!r}); import stacks; "
+        "from pathlib import Path; "
+        f"print(json.dumps(stacks.gcs_dies({kind!r}, Path({str(mission)!r}), {speedup!r}, "
+        f"Path({str(workdir)!r}))))"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])

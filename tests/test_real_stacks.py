@@ -1,0 +1,181 @@
+"""Real flight stacks fly the paper's formation: ArduCopter SITL and PX4 SIH fleets.
+
+One real instance per mission vehicle (../shared/sitl, ../shared/px4, or
+$ARDUCOPTER_SITL / $PX4_SITL; skipped, saying why, where they are absent),
+started by ``python -m flights.fly --vehicles ...`` as a user would. Every figure
+is recomputed from the tlog's LOCAL_POSITION_NED and GPS_GLOBAL_ORIGIN
+(flights/tlog_figures.py), independently of the GCS's own metrics, which are
+checked against them. Times are flight seconds; ArduCopter flies at 4x, PX4 at
+2x (as fast as its lockstep holds beside the GCS on two cores).
+
+PX4 SIH's figures are bounded by its own estimator: a vehicle holding a position
+with PX4's controller wanders 0.3 m (EKF, one sigma per axis), five of them
+standing in formation under this GCS keep 0.27 m RMS, and in flight the velocity
+its EKF reports disagrees with its reported track by up to 0.6 m/s for seconds,
+which swings the leader's velocity frame (and every slot 2.8 m behind it) by up
+to 15 degrees. The bounds below are what that allows (README, "Real autopilots").
+"""
+
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from stacks import (
+    FOLLOW_PROFILE,
+    PAPER,
+    ROOT,
+    STRAIGHT,
+    assert_agrees_with_the_tlog,
+    demo,
+    fly,
+    needs_arducopter,
+    needs_px4,
+    run_gcs_dies,
+    variant,
+)
+from test_flight_udp import alive, children, wait_for
+
+from flights.report import PLOTS
+
+WIND = ("--wind", "5", "--turbulence", "2", "--wind-dir", "45")
+
+
+def paper(tmp_path, ramp: str):
+    """The paper's mission, with its ramped turn or the paper's instant turn entry."""
+    if ramp == "ramped":
+        return PAPER
+    return variant(PAPER, tmp_path / "paper_ramp0.yaml", ramp=0.0)
+
+
+def assert_arducopter_figures(flight, scale: float = 1.0) -> None:
+    """The issue's figures for real ArduCopter, ``scale`` times looser (wind: 1.5)."""
+    f = flight.figures
+    assert flight.status == 0, flight.output
+    assert flight.summary["lost"] == []
+    assert f["time_to_form"] is not None and f["time_to_form"] <= 5.0 * scale, f
+    assert flight.worst(STRAIGHT, "rms") <= 0.08 * scale
+    assert flight.worst(("turn",), "peak") <= 0.25 * scale
+    assert f["min_separation"]["distance"] >= 0.8 / scale, f["min_separation"]
+    assert f["max_sample_delay"] < 0.5  # the GCS placed its samples (it saw them this late)
+
+
+@needs_arducopter
+def test_demo_on_arducopter_sitl_flies_the_paper_formation_and_reports_it(tmp_path):
+    """scripts/demo --vehicles arducopter-sitl: five real instances, the run folder and
+    report the default demo writes, and the figures from its tlog."""
+    flight = demo(tmp_path / "runs", "arducopter-sitl", 4)
+    assert_arducopter_figures(flight)
+    assert_agrees_with_the_tlog(flight)
+    for name in ("gcs.tlog", "telemetry.csv", "metrics.json", "report.md", *PLOTS):
+        assert (flight.folder / name).stat().st_size > 0, name
+    assert "Paper vs. this run" in (flight.folder / "report.md").read_text()
+    for v in ("leader", "follower1", "follower4"):  # each instance had a working directory
+        assert (flight.folder / v / "arducopter.log").exists()
+
+
+@needs_arducopter
+def test_arducopter_sitl_flies_the_paper_formation_entering_the_turn_at_once(tmp_path):
+    flight = fly(tmp_path / "flight", "arducopter-sitl", paper(tmp_path, "ramp0"), 4)
+    assert_arducopter_figures(flight)
+    assert_agrees_with_the_tlog(flight)
+
+
+@needs_arducopter
+@pytest.mark.parametrize("ramp", ["ramped", "ramp0"])
+def test_arducopter_sitl_flies_the_paper_formation_in_wind(tmp_path, ramp):
+    """SIM_WIND_SPD 5, SIM_WIND_TURB 2, SIM_WIND_T 1 (the same wind at every height)."""
+    flight = fly(tmp_path / "flight", "arducopter-sitl", paper(tmp_path, ramp), 4, *WIND)
+    assert_arducopter_figures(flight, scale=1.5)
+    # Turbulence shakes the leader's velocity; slowing to a stop its course is frozen at a
+    # slightly different angle by the GCS's filter and the tlog's centred average, which
+    # moves slots 2.8 m back by a few centimetres.
+    assert_agrees_with_the_tlog(flight, tolerance=0.06)
+
+
+@needs_arducopter
+def test_arducopter_sitl_on_the_follow_modes_own_profile(tmp_path):
+    """ArduPilot Follow on this profile and these vehicles: formed in 2.8 s, RMS / peak
+    0.22 / 0.43 m straight and 0.33 / 0.41 m in the turn. This GCS forms in about the
+    same time (the vehicles' acceleration and jerk limits bound it) and keeps the
+    formation five to ten times tighter."""
+    flight = fly(tmp_path / "flight", "arducopter-sitl", FOLLOW_PROFILE, 4)
+    f = flight.figures
+    assert flight.status == 0, flight.output
+    assert f["time_to_form"] is not None and f["time_to_form"] <= 3.0, f
+    assert flight.worst(("straight",), "rms") <= 0.05
+    assert flight.worst(("turn",), "peak") <= 0.2
+    assert flight.worst(("stop",), "peak") <= 0.2
+    assert f["min_separation"]["distance"] >= 0.8
+    assert_agrees_with_the_tlog(flight)
+
+
+@needs_px4
+@pytest.mark.parametrize("ramp", ["ramped", "ramp0"])
+def test_px4_sih_flies_the_paper_formation(tmp_path, ramp):
+    flight = fly(tmp_path / "flight", "px4-sih", paper(tmp_path, ramp), 2)
+    f = flight.figures
+    assert flight.summary["phase"] == "done" and flight.summary["lost"] == [], flight.output
+    moving = [p for p in f["phases"] if p["start"] >= 10.0 and p["end"] <= 54.5]
+    assert max(p["rms_all"] for p in moving) <= 0.6, moving
+    assert max(p["peak_all"] for p in moving) <= 1.2, moving
+    # stopping, the leader's velocity frame is lost in its EKF's velocity noise (0.3 m/s)
+    # well above the speed the course freezes at: no runaway, no collision
+    assert max(p["peak_all"] for p in f["phases"] if p["start"] >= 54.5) <= 3.0
+    assert f["min_separation"]["distance"] >= 0.5, f["min_separation"]
+    # every vehicle's offboard-loss action was set to hold and read back before it armed
+    assert flight.gcs_log.count("setpoint loss -> hold (COM_OBL_RC_ACT = 5)") == 5
+    assert_agrees_with_the_tlog(flight, tolerance=0.05)
+
+
+PAIR = ROOT / "mission" / "pair_straight.yaml"
+PX4_HOLD, PX4_RTL, GUIDED = (4 << 16) | (3 << 24), (4 << 16) | (5 << 24), 4
+
+
+@needs_px4
+def test_px4_holds_when_the_gcs_dies(tmp_path):
+    """With COM_OBL_RC_ACT set to Hold at bring-up, PX4 keeps its last setpoint for
+    COM_OF_LOSS_T after the GCS is killed, then holds: never Return, which would fly
+    every follower home across the others."""
+    seen = run_gcs_dies("px4-sih", PAIR, 2, tmp_path)
+    for sysid in ("1", "2"):
+        assert seen["modes"][sysid][-1] == PX4_HOLD, seen
+        assert PX4_RTL not in seen["modes"][sysid], seen
+
+
+@needs_arducopter
+def test_arducopter_brakes_and_holds_in_guided_when_the_gcs_dies(tmp_path):
+    """GUID_TIMEOUT: the last velocity for 3 s, then a stop, still in GUIDED."""
+    seen = run_gcs_dies(
+        "arducopter-sitl",
+        PAIR,
+        4,
+        tmp_path,
+    )
+    assert seen["modes"]["2"] == [GUIDED], seen
+    assert seen["moved"]["2"] < 2.0 * 3.5 + 2.0, seen  # 2 m/s for 3 s and a 1.7 m stop
+
+
+@pytest.mark.parametrize(
+    ("kind", "binary", "sig"),
+    [
+        pytest.param("arducopter-sitl", "arducopter", signal.SIGINT, marks=needs_arducopter),
+        pytest.param("px4-sih", "px4", signal.SIGKILL, marks=needs_px4),
+    ],
+)
+def test_a_real_fleet_is_torn_down_with_nothing_left_running(kind, binary, sig):
+    """Ctrl-C stops the GCS first (it leaves every vehicle holding), then every instance;
+    a killed launcher takes them with it (parent-death signal)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "flights.fly", str(PAIR), "--vehicles", kind, "--speedup", "2",
+         "--quiet"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    assert wait_for(lambda: len(children(proc.pid)) == 3, 30), "two instances and the GCS"
+    kids = children(proc.pid)
+    names = [Path(f"/proc/{k}/comm").read_text().strip() for k in kids]
+    assert names.count(binary) == 2, names
+    proc.send_signal(sig)
+    proc.wait(timeout=60)
+    assert wait_for(lambda: not any(alive(k) for k in kids), 20), "instances left running"
