@@ -32,9 +32,9 @@ from mission.connection import ConnectionStringError, parse_connection
 from mission.geo import Geodetic
 from mission.model import (
     END_ACTIONS,
-    LOSS_ACTIONS,
     FLAVOURS,
     FRAMES,
+    LOSS_ACTIONS,
     ROLES,
     SEGMENT_KINDS,
     YAW_MODES,
