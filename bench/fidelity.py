@@ -1,15 +1,18 @@
 """Fidelity of the simulator: the same probes on our vehicles and on the real stacks.
 
-    .venv/bin/python bench/fidelity.py [--record] [--only ardupilot|px4]
+    .venv/bin/python bench/fidelity.py [--record] [--only ardupilot|px4] [--recorded]
 
 For each autopilot it starts one fresh vehicle per probe (flights/probes.py):
 our simulator in that flavour, and the real stack (ArduCopter SITL at 4x,
-PX4 SIH at 2x; as root, on a private loopback), and prints the figures side by
-side. A dynamic figure is marked ``ok`` within 15 % (or within a small
-absolute margin for figures near zero), a protocol behaviour ``same`` or
-``DIFFERS``; the README lists every difference and why. With ``--record`` the
-real stacks' figures are written to bench/fidelity_real.json, which
-tests/test_fidelity.py checks our simulator against.
+PX4 SIH at 2x, our simulator at the same speedup: PX4's start-up script scales
+COM_OF_LOSS_T with it; as root, on a private loopback), and prints the figures
+side by side. With ``--recorded`` the real stacks' figures come from
+bench/fidelity_real.json instead of a new run. A dynamic figure is marked
+``ok`` within 15 % (or within a small absolute margin for figures near zero), a
+protocol behaviour ``same`` or ``DIFFERS``; the README lists every difference
+and why. With ``--record`` the real stacks' figures are written to
+bench/fidelity_real.json, which tests/test_fidelity.py checks our simulator
+against.
 """
 
 from __future__ import annotations
@@ -29,12 +32,12 @@ from flights.fleets import StackNotFound
 HERE = Path(__file__).resolve().parent
 RECORD = HERE / "fidelity_real.json"
 STACKS = {"ardupilot": ("arducopter-sitl", 4.0), "px4": ("px4-sih", 2.0)}
-SIM_SPEEDUP = 4.0
 #: Relative tolerance of a dynamic figure, and absolute floors for figures near zero.
 TOLERANCE = 0.15
 FLOORS = {"overshoot": 0.02, "pull_back": 0.05}
 DYNAMIC = ("t63", "speed_after_2s", "speed_after_8s", "overshoot", "peak_accel",
-           "stop_distance", "pull_back", "takeoff_time", "takeoff_altitude")  # fmt: skip
+           "stop_distance", "pull_back", "takeoff_time", "takeoff_altitude",
+           "velocity_kept", "position_velocity_kept")  # fmt: skip
 LABELS = {
     "t63": "velocity step 0→2 m/s: 63 % reached, s",
     "speed_after_2s": "… speed after 2 s, m/s",
@@ -111,20 +114,24 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--record", action="store_true", help="write bench/fidelity_real.json")
     p.add_argument("--only", choices=sorted(STACKS), help="one autopilot only")
+    p.add_argument("--recorded", action="store_true", help="the real stacks' recorded figures")
     args = p.parse_args()
     if netns.can_unshare():
         netns.enter_private_loopback()
     recorded = json.loads(RECORD.read_text()) if RECORD.exists() else {}
     for flavour in [args.only] if args.only else sorted(STACKS):
         kind, speedup = STACKS[flavour]
-        try:
-            real = measure(kind, speedup, flavour)
-        except StackNotFound as err:
-            print(f"{flavour}: {err}; using the recorded figures")
+        if args.recorded:
             real = recorded.get(flavour, {})
         else:
-            recorded[flavour] = real
-        ours = measure("sim", SIM_SPEEDUP, flavour)
+            try:
+                real = measure(kind, speedup, flavour)
+            except StackNotFound as err:
+                print(f"{flavour}: {err}; using the recorded figures")
+                real = recorded.get(flavour, {})
+            else:
+                recorded[flavour] = real
+        ours = measure("sim", speedup, flavour)
         show(flavour, real, ours)
     if args.record:
         RECORD.write_text(json.dumps(recorded, indent=2, sort_keys=True) + "\n")

@@ -205,6 +205,7 @@ class Fleet:
 
     def _spawn(self, args: list[str], cwd: Path, log: Path, env: dict | None = None):
         cwd.mkdir(parents=True, exist_ok=True)
+        log.parent.mkdir(parents=True, exist_ok=True)
         out = open(log, "w")  # noqa: SIM115 (the child owns it)
         try:
             proc = subprocess.Popen(
