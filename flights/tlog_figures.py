@@ -13,13 +13,17 @@ only:
   followed too);
 * **the common frame**: every vehicle's local position plus its origin's
   offset from the leader's origin, by ArduPilot's own flat-earth scaling
-  (``Location::get_distance_NE``: 1e-7° of latitude is 0.011131884502 m);
+  (``Location::get_distance_NE``: 1e-7° of latitude is 0.011131884502 m); the
+  origin is the vehicle's newest GPS_GLOBAL_ORIGIN as the formation starts,
+  else its newest HOME_POSITION less home's local position (PX4's first home,
+  before its EKF has an origin, is provisional);
 * **the slots**: the leader's course from its own reported velocity, averaged
   over COURSE_WINDOW s around each instant (an EKF's velocity on a simulated GPS
   is noisy sample by sample), frozen below the mission's
   ``course_freeze_speed`` and trusted again above ``course_trust_speed`` (at
-  the start, its heading); slot i at p_L + R(ψ) s_i, slot down added to the
-  leader's;
+  the start, its heading), smoothed with the mission's ``course_tau``, less and
+  less as the leader slows to the freeze speed, forwards and backwards (see
+  ``_course``); slot i at p_L + R(ψ) s_i, slot down added to the leader's;
 * **the formation phase**: from the first velocity setpoint the GCS sent to a
   follower to the end of the leader profile, cut into the profile's segments.
 
@@ -32,6 +36,7 @@ ground speeds per segment. Errors are 3-D distances to the slot point, m.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -71,6 +76,8 @@ class Track:
     pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     vel: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     origin: tuple[float, float, float] | None = None  # lat deg, lon deg, alt m
+    #: What ``origin`` came from: "GPS_GLOBAL_ORIGIN" or "HOME_POSITION".
+    origin_source: str | None = None
     yaw: list[tuple[float, float]] = field(default_factory=list)  # (received t, rad)
     #: Largest correction of a sample's instant over its arrival time, s.
     max_delay: float = 0.0
@@ -91,6 +98,10 @@ def read_tlog(path: str | Path, sysids: list[int], followers: list[int], gcs_sys
     conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega", robust_parsing=True)
     raw: dict[int, list[tuple[float, float, tuple, tuple]]] = {s: [] for s in sysids}
     tracks = {s: Track(s) for s in sysids}
+    # each vehicle's newest GPS_GLOBAL_ORIGIN, and home-derived origin, as the formation
+    # starts (or the first after it)
+    reported: dict[int, tuple[float, float, float]] = {}
+    homes: dict[int, tuple[float, float, float]] = {}
     t0 = None
     start = None
     types = ["LOCAL_POSITION_NED", "GPS_GLOBAL_ORIGIN", "HOME_POSITION", "ATTITUDE",
@@ -124,18 +135,23 @@ def read_tlog(path: str | Path, sysids: list[int], followers: list[int], gcs_sys
                 (stamp - t0, msg.time_boot_ms / 1000.0, (msg.x, msg.y, msg.z),
                  (msg.vx, msg.vy, msg.vz))
             )  # fmt: skip
-        elif kind == "GPS_GLOBAL_ORIGIN" and tr.origin is None:
-            tr.origin = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
-        elif kind == "HOME_POSITION" and tr.origin is None:
+        elif kind == "GPS_GLOBAL_ORIGIN" and (start is None or src not in reported):
+            reported[src] = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+        elif kind == "HOME_POSITION" and (start is None or src not in homes):
             # origin = home moved back by home's own local position
             lat, lon = msg.latitude * 1e-7, msg.longitude * 1e-7
             dlat = -msg.x / (_SCALE * 1e7)
             dlon = -msg.y / (_SCALE * 1e7 * math.cos(math.radians(lat)))
-            tr.origin = (lat + dlat, lon + dlon, msg.altitude * 1e-3 + msg.z)
+            homes[src] = (lat + dlat, lon + dlon, msg.altitude * 1e-3 + msg.z)
         elif kind == "ATTITUDE":
             tr.yaw.append((stamp - t0, msg.yaw))
     for sysid, rows in raw.items():
         _place_samples(tracks[sysid], rows)
+        tr = tracks[sysid]
+        if sysid in reported:
+            tr.origin, tr.origin_source = reported[sysid], "GPS_GLOBAL_ORIGIN"
+        elif sysid in homes:
+            tr.origin, tr.origin_source = homes[sysid], "HOME_POSITION"
     return Tlog(tracks, start, t0 or 0.0)
 
 
@@ -162,8 +178,6 @@ def _place_samples(tr: Track, rows: list) -> None:
     n = len(boot)
     # centred moving minimum over ENVELOPE_WINDOW of vehicle time
     half = ENVELOPE_WINDOW / 2.0
-    from collections import deque
-
     window: deque[int] = deque()
     for k in range(n):
         while hi < n and boot[hi] <= boot[k] + half:
@@ -208,7 +222,8 @@ def figures(
     Returns ``time_to_form`` (s after the formation phase starts, None if never),
     ``phases`` (label, start, end, rms, peak, rms_all, peak_all, mean_speed),
     ``min_separation`` (distance, t, between), ``max_error_kept`` and
-    ``followers`` (rms, peak once formed). Raises TlogFiguresError when a vehicle
+    ``followers`` (rms, peak once formed), ``origin_sources`` (what each vehicle's origin
+    came from). Raises TlogFiguresError when a vehicle
     has no positions or no origin, or the phase never started.
     """
     leader_v = mission.leader_vehicle
@@ -296,33 +311,54 @@ def figures(
             "between": [names[i], names[j]],
         },
         "max_sample_delay": max(tr.max_delay for tr in log.tracks.values()),
+        "origin_sources": {v.name: log.tracks[v.sysid].origin_source for v in mission.vehicles},
     }
 
 
 def _course(t: np.ndarray, lvel: np.ndarray, leader: Track, mission: Mission) -> np.ndarray:
-    """The leader's course on the grid: from its velocity (averaged over COURSE_WINDOW),
-    frozen when slow (hysteresis)."""
+    """The leader's course on the grid, as the mission defines the formation's frame.
+
+    The direction of its velocity averaged over COURSE_WINDOW, centred; trusted
+    above ``course_trust_speed`` and frozen below ``course_freeze_speed``
+    (hysteresis; before it is first trusted, its heading); smoothed with time
+    constant ``course_tau`` / w, where w = ((v − freeze)/(trust − freeze))² below the
+    trust speed (1 above), forwards and then backwards in time, so a steady turn
+    is not delayed.
+    """
     p = mission.formation
     width = max(round(COURSE_WINDOW * GRID_RATE), 1)
     kernel = np.ones(width) / width
     lvel = np.stack(
         [np.convolve(np.nan_to_num(lvel[:, k]), kernel, mode="same") for k in (0, 1)], axis=1
     )
-    course = np.empty(len(t))
+    speed = np.hypot(lvel[:, 0], lvel[:, 1])
+    measured = np.arctan2(lvel[:, 1], lvel[:, 0])
+    span = p.course_trust_speed - p.course_freeze_speed
+    weight = np.clip((speed - p.course_freeze_speed) / span, 0.0, 1.0) ** 2
+    step = weight / GRID_RATE
+    gain = np.ones(len(t)) if p.course_tau == 0 else step / (p.course_tau + step)
     yaw = [y for (ty, y) in leader.yaw if ty <= t[0]]
     psi = yaw[-1] if yaw else mission.leader.heading
-    trusted = False
+    forward = np.empty(len(t))
+    trusted = np.zeros(len(t), dtype=bool)
+    was = False
     for k in range(len(t)):
-        vn, ve = lvel[k, 0], lvel[k, 1]
-        speed = math.hypot(vn, ve) if math.isfinite(vn) else 0.0
-        if trusted and speed < p.course_freeze_speed:
-            trusted = False
-        elif not trusted and speed > p.course_trust_speed:
-            trusted = True
-        if trusted:
-            psi = math.atan2(ve, vn)
-        course[k] = psi
+        now = speed[k] >= p.course_freeze_speed if was else speed[k] > p.course_trust_speed
+        if now:
+            turn = _wrap(measured[k] - psi)
+            psi += turn * gain[k] if was else turn
+        forward[k] = psi
+        trusted[k] = was = now
+    course = forward.copy()
+    for k in range(len(t) - 2, -1, -1):
+        if trusted[k] and trusted[k + 1]:
+            course[k] = course[k + 1] + _wrap(forward[k] - course[k + 1]) * gain[k]
     return course
+
+
+def _wrap(angle: float) -> float:
+    """``angle`` in [−π, π), rad."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _time_to_form(rel: np.ndarray, err: np.ndarray, tolerance: float, hold: float):

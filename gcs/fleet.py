@@ -9,9 +9,11 @@ STATUSTEXT); other components of the same system are counted, not used.
 Frames: ``local_pos`` is in the vehicle's own LOCAL_POSITION_NED frame
 (origin: its EKF origin). ``common_pos`` adds the offset of that origin in
 the common frame, from the mission's ``origin`` override when given, else
-from GPS_GLOBAL_ORIGIN (or HOME_POSITION minus home's local position). The
-common frame's origin is the mission's ``reference``, or the leader's own
-origin when the mission gives none.
+from GPS_GLOBAL_ORIGIN (until one arrives, the newest HOME_POSITION minus
+home's local position: PX4 reports a provisional home, at local 0, before its
+EKF has an origin, so an early home can be metres off). The common frame's
+origin is the mission's ``reference``, or the leader's own origin when the
+mission gives none.
 
 Non-finite or absurd telemetry is rejected and counted, never stored.
 """
@@ -79,6 +81,8 @@ class VehicleState:
     #: (gcs/drag.py).
     drag: DragEstimate = field(default_factory=DragEstimate)
     origin: Geodetic | None = None
+    #: Whether ``origin`` is the vehicle's own GPS_GLOBAL_ORIGIN (else from its home).
+    origin_reported: bool = False
     home: Geodetic | None = None
     #: Offset of the vehicle's local origin in the common frame, NED m.
     origin_offset: np.ndarray | None = None
@@ -238,6 +242,7 @@ class Fleet:
         point = Geodetic.from_mavlink(msg.latitude, msg.longitude, msg.altitude)
         if not _plausible(point):
             return False
+        s.origin_reported = True
         self._set_origin(s, point)
         return True
 
@@ -251,8 +256,8 @@ class Fleet:
         ):
             return False
         s.home = home
-        if s.origin is None:
-            # origin = home moved back by home's own local position
+        if not s.origin_reported:
+            # origin = home moved back by home's own local position, the newest home's
             lat, lon, alt = geo.geodetic_of(home, -local)
             self._set_origin(s, Geodetic(float(lat), float(lon), float(alt)))
         return True

@@ -17,16 +17,21 @@ slot (forward, right) of follower i (DESIGN.md, "The formation law"):
    feedforward          dp_i*/dt = v_L + ψ̇_L R(ψ_L) J s_i
 4. altitude             v_z = k_z (z_L + slot_down − z_i) + v_L,z; yaw held or = ψ_L
 5. what a real controller needs: horizontal speed and acceleration limits,
-   the PI correction capped at sqrt(2 max_accel |e|) so a follower far from
-   its slot arrives without overshooting (a vehicle that brakes at max_accel
-   cannot stop from a faster approach; no effect below |e| = 2 max_accel/kp²),
+   the PI correction capped at the speed v a vehicle can stop from within |e|
+   if it reacts after ``response_time`` τ and then brakes at ``approach_accel``
+   a (|e| = v τ + v²/2a), so a follower far from its slot arrives without
+   overshooting (no effect close to the slot, where K_p |e| is below it),
    anti-windup (integration only within ``integrator_zone`` of the slot, none
    while saturated, and a bound), integrator reset when a follower (re)joins,
    non-finite input refused;
 6. the course is trusted above ``course_trust_speed`` and frozen below
    ``course_freeze_speed`` (hysteresis); at start it is the leader's yaw; the
    formation's frame follows it at most ``course_max_rate`` (a hand-flown
-   leader can reverse at once, which would jump every slot across);
+   leader can reverse at once, which would jump every slot across), filtered
+   with ``course_tau``, and less and less as the leader slows towards the
+   freeze speed (:func:`course_weight`), where its velocity's direction is
+   mostly noise or wind; speeds here are the leader's filtered
+   (``estimate_tau``), so one noisy sample does not re-trust a leader at rest;
 7. beyond the paper: the slot's acceleration
    d²p_i*/dt² = a_L + ψ̈ R J s_i − ψ̇² R s_i as an acceleration feedforward,
    and an optional prediction of every state ``lead_time`` ahead (leader and
@@ -117,6 +122,7 @@ class LawState:
     course_trusted: bool = False
     course_rate: float = 0.0  # rad/s
     course_accel: float = 0.0  # rad/s²
+    leader_speed: float = 0.0  # m/s, horizontal, filtered (estimate_tau)
     leader_vel: np.ndarray | None = None  # (3,) last leader velocity
     leader_acc: np.ndarray | None = None  # (3,) filtered leader acceleration
     integral: np.ndarray | None = None  # (M, 2) ∫e dt, leader frame, m·s
@@ -154,6 +160,19 @@ def _slots(leader_pos: np.ndarray, r: np.ndarray, slots: np.ndarray) -> np.ndarr
     return out
 
 
+def course_weight(p: Formation, speed: float) -> float:
+    """How far the leader's velocity direction is trusted as its course at ``speed``
+    (m/s, ground): 1 at or above ``course_trust_speed``, falling as
+    ((speed − freeze) / (trust − freeze))² to 0 at ``course_freeze_speed``. A
+    direction's noise grows as 1/speed, so a leader slowing to a stop (in wind, or on
+    an EKF's noisy velocity) leaves the formation's frame where it flew, not where
+    its last few centimetres pointed."""
+    span = p.course_trust_speed - p.course_freeze_speed
+    if span <= 0 or speed >= p.course_trust_speed:
+        return 1.0
+    return max(0.0, (speed - p.course_freeze_speed) / span) ** 2
+
+
 def _update_course(
     p: Formation, st: LawState, leader: Leader, dt: float, plan_rate: float | None
 ) -> LawState:
@@ -161,19 +180,20 @@ def _update_course(
 
     While trusted, the course is a complementary filter of the measured one: it turns
     at the known course rate (the plan's, else the estimate) and is pulled towards
-    the leader's velocity direction with time constant ``course_tau``, so a noisy
-    velocity (an EKF on a simulated GPS) does not swing the slots, and a steady turn
-    is followed without lag.
+    the leader's velocity direction with time constant ``course_tau`` divided by
+    :func:`course_weight`, so a noisy velocity (an EKF on a simulated GPS) does not
+    swing the slots, and a steady turn is followed without lag.
     """
     v = np.asarray(leader.vel, dtype=float)
-    speed = math.hypot(v[0], v[1])
+    measured_speed = math.hypot(v[0], v[1])
     if not st.started:
         return replace(
             st,
             started=True,
             t=leader.t,
             course=wrap(leader.yaw),
-            course_trusted=speed > p.course_trust_speed,
+            course_trusted=measured_speed > p.course_trust_speed,
+            leader_speed=measured_speed,
             course_rate=0.0,
             course_accel=0.0,
             leader_vel=v.copy(),
@@ -183,6 +203,9 @@ def _update_course(
     acc = st.leader_acc.copy()
     if dt > 0:
         acc += alpha * ((v - st.leader_vel) / dt - acc)
+    # trust by the filtered speed: one noisy sample of a leader at rest must not re-trust
+    # its course
+    speed = st.leader_speed + alpha * (measured_speed - st.leader_speed)
     trusted = st.course_trusted
     if trusted and speed < p.course_freeze_speed:
         trusted = False
@@ -192,8 +215,11 @@ def _update_course(
     if trusted:
         turn = wrap(math.atan2(v[1], v[0]) - st.course)
         if st.course_trusted and dt > 0:
-            ahead = (plan_rate if plan_rate is not None else st.course_rate) * dt
-            turn = ahead + wrap(turn - ahead) * dt / (p.course_tau + dt)
+            weight = course_weight(p, speed)
+            # the plan's course rate is known; an estimated one is trusted as the course is
+            ahead = (plan_rate if plan_rate is not None else st.course_rate * weight) * dt
+            gain = 1.0 if p.course_tau == 0 else weight * dt / (p.course_tau + weight * dt)
+            turn = ahead + wrap(turn - ahead) * gain
         limit = p.course_max_rate * dt
         course = wrap(st.course + min(max(turn, -limit), limit))
         if st.course_trusted and dt > 0:
@@ -208,6 +234,7 @@ def _update_course(
         course_trusted=trusted,
         course_rate=rate,
         course_accel=rate_acc,
+        leader_speed=speed,
         leader_vel=v.copy(),
         leader_acc=acc,
     )

@@ -29,11 +29,14 @@ Preparation of one vehicle:
 
 Formation: each new leader LOCAL_POSITION_NED runs the law (gcs/formation.py)
 and sends every follower its setpoint; the supervisor drives a scripted
-leader at ``gcs.rate``. Failsafes: a stale leader (no update for
-``gcs.stale_timeout``) makes followers hold (zero velocity) until it is back,
-when the law restarts; a stale follower is reported and its integrator reset
-when it rejoins; ``shutdown`` sends zero velocity and each autopilot's hold
-mode.
+leader at ``gcs.rate``. Failsafes: a leader out of hand — stale (no update
+for ``gcs.stale_timeout``), disarmed, or (one the GCS flies) out of its
+guided mode — makes followers hold (zero velocity) until it is back, when the
+law restarts; the law restarts too when the leader's time goes back (a
+reboot); a cycle that fails holds the followers; a setpoint is re-sent
+between slow leader samples for at most ``gcs.stale_timeout``, never later; a
+stale follower is reported and its integrator reset when it rejoins;
+``shutdown`` sends zero velocity and each autopilot's hold mode.
 """
 
 from __future__ import annotations
@@ -253,6 +256,8 @@ class Manager:
         self.law_state = formation.LawState()
         self.formation_start: float | None = None
         self.end_reason = ""
+        #: What the vehicles do as the flight ends: the mission's end action, or hold.
+        self.end_action = mission.end_action
         self.last_errors = np.full(len(self.followers), math.nan)
         self.last_command: formation.Command | None = None
         self._start = None
@@ -270,6 +275,8 @@ class Manager:
         #: The last control cycle, for the record, and how many there have been.
         self.cycle: Cycle | None = None
         self.cycles = 0
+        #: Formation cycles that raised (each one held the followers).
+        self.cycle_errors = 0
         self._sysids = tuple(v.sysid for v in mission.vehicles)  # record rows, mission order
         self._leader_row = self._sysids.index(mission.leader_vehicle.sysid)
         self._follower_rows = np.array(
@@ -343,17 +350,50 @@ class Manager:
             self.phase == Phase.FORMATION
             and state is leader
             and leader.position_updates > before
-            and leader.fresh(now, self.gcs.stale_timeout)
+            and self._leader_in_hand(now)
         ):
-            return self._control_cycle(now)
+            try:
+                return self._control_cycle(now)
+            except Exception:  # a cycle that fails must leave no follower on its last command
+                self.cycle_errors += 1
+                if self.cycle_errors == 1:
+                    log.exception("formation cycle failed: followers hold")
+                return self._hold_followers(now)
         return []
+
+    def _leader_in_hand(self, now: float) -> bool:
+        """Whether the leader's state can steer the followers: fresh, armed, and (when this
+        GCS flies it) in its guided mode. A rebooted or landed leader is none of these."""
+        leader = self.fleet.leader
+        return (
+            leader.fresh(now, self.gcs.stale_timeout)
+            and leader.armed
+            and (self.external_leader or self._in_guided(leader))
+        )
+
+    def _hold_followers(self, now: float) -> list[Outgoing]:
+        """Zero velocity to every follower, kept as its last setpoint."""
+        ms = self._ms(now)
+        out: list[Outgoing] = []
+        for f in self.followers:
+            msg = ap.velocity_setpoint(f.sysid, ms, np.zeros(3))
+            self._follower_out[f.sysid] = msg
+            out.append((f.sysid, msg))
+        return out
 
     # ---- the formation cycle ----------------------------------------------------------
     def _control_cycle(self, now: float) -> list[Outgoing]:
+        """The law on the leader's newest sample, every position brought to ``now``."""
         leader = self.fleet.leader
         if self._leader_stale:
             log.info("leader is back: formation law restarts")
             self._leader_stale = False
+            self.law_state = formation.LawState()
+        if self.law_state.started and leader.boot_time < self.law_state.t:
+            log.warning(
+                "leader's time went back (%.3f s -> %.3f s; a reboot?): formation law restarts",
+                self.law_state.t, leader.boot_time,
+            )  # fmt: skip
             self.law_state = formation.LawState()
         m = len(self.followers)
         pos = np.full((m, 3), math.nan)
@@ -498,18 +538,22 @@ class Manager:
             )
 
     def _request_origin(self, s: VehicleState, task: _Task, now: float) -> None:
-        """Ask for GPS_GLOBAL_ORIGIN and HOME_POSITION every 2 s until the origin is known."""
-        if s.origin_offset is not None or now < task.origin_next:
+        """Ask for GPS_GLOBAL_ORIGIN every 2 s until the vehicle reports it (an origin from
+        its home is a stand-in), and for HOME_POSITION until some origin is known."""
+        if s.origin_reported or s.vehicle.origin is not None or now < task.origin_next:
             return
         task.origin_next = now + 2.0
-        for msg_id, label in (
-            (mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, "request GPS_GLOBAL_ORIGIN"),
-            (mavlink.MAVLINK_MSG_ID_HOME_POSITION, "request HOME_POSITION"),
-        ):
+        wanted = [(mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, "request GPS_GLOBAL_ORIGIN")]
+        if s.origin is None:
+            wanted.append((mavlink.MAVLINK_MSG_ID_HOME_POSITION, "request HOME_POSITION"))
+        for msg_id, label in wanted:
             if not self.commands.busy(s.sysid, label):
                 self.commands.submit(s.sysid, ap.request_message(s.sysid, msg_id), label)
 
     def _prepare(self, now: float, setpoint_due: bool) -> list[Outgoing]:
+        timeout = self.gcs.prepare_timeout
+        if timeout and now - self.phase_since > timeout:
+            return self._give_up_preparing(now, timeout)
         out: list[Outgoing] = self._params_out
         self._params_out = []
         ready = True
@@ -534,6 +578,22 @@ class Manager:
             self._set_phase(Phase.FORMATION, now, f"{self.mission.flight_duration:g} s")
             out += self._formation(now, True)
         return out
+
+    def _give_up_preparing(self, now: float, timeout: float) -> list[Outgoing]:
+        """Bring-up took longer than ``timeout``: say who was not ready and why, and end
+        with every vehicle in the air holding."""
+        stuck = []
+        for s in self.fleet.vehicles.values():
+            task = self.tasks[s.sysid]
+            if task.step == Step.READY and s.origin_offset is not None:
+                continue
+            step = task.step.value if task.step != Step.READY else "origin"
+            said = f", last said: {s.texts[-1][2].strip()!r}" if s.texts else ""
+            stuck.append(f"{s.name} ({s.sysid}) at {step}{said}")
+        self.end_reason = f"not ready within {timeout:g} s: " + "; ".join(stuck)
+        self.end_action = "hold"
+        self._set_phase(Phase.END, now, f"hold ({self.end_reason})")
+        return self._end(now, True)
 
     def _watch(self, s: VehicleState, task: _Task, now: float) -> None:
         """An external leader: ask for its telemetry; ready once it is seen flying level."""
@@ -684,14 +744,19 @@ class Manager:
             acc = acc + self._drag(leader) * vel
             out.append((leader.sysid, ap.trajectory_setpoint(leader.sysid, ms, pos, vel, acc)))
             self._leader_cmd = vel
-        if not leader.fresh(now, self.gcs.stale_timeout):
+        if not self._leader_in_hand(now):
             if not self._leader_stale:
-                log.warning("leader is stale: followers hold")
+                why = (
+                    "stale"
+                    if not leader.fresh(now, self.gcs.stale_timeout)
+                    else ("disarmed" if not leader.armed else "out of its guided mode")
+                )
+                log.warning("leader is %s: followers hold", why)
                 self._leader_stale = True
-            for f in self.followers:
-                msg = ap.velocity_setpoint(f.sysid, ms, np.zeros(3))
-                self._follower_out[f.sysid] = msg
-                out.append((f.sysid, msg))
+            out += self._hold_followers(now)
+        elif now - self._last_cycle > self.gcs.stale_timeout:
+            # no cycle for a while (each failed, or none ran): never re-send an old command
+            out += self._hold_followers(now)
         elif now - self._last_cycle > 2.5 / self.gcs.rate:
             # leader telemetry slower than the setpoint rate: keep the followers' stream alive
             out += [(sysid, msg) for sysid, msg in self._follower_out.items()]
@@ -731,11 +796,12 @@ class Manager:
         if self.phase in (Phase.END, Phase.DONE):
             return self._end(now, True)
         self.end_reason = "shutdown"
+        self.end_action = "hold"
         self._set_phase(Phase.END, now, "shutdown: every vehicle holds")
-        return self._end(now, True, action="hold")
+        return self._end(now, True)
 
-    def _end(self, now: float, setpoint_due: bool, action: str | None = None) -> list[Outgoing]:
-        action = action or ("hold" if self.end_reason == "shutdown" else self.mission.end_action)
+    def _end(self, now: float, setpoint_due: bool) -> list[Outgoing]:
+        action = self.end_action
         out: list[Outgoing] = []
         flying = [s for s in self._commanded() if s.armed]
         ask = now >= self._end_next_try
@@ -794,6 +860,7 @@ class Manager:
             "end_reason": self.end_reason,
             "formation": self.metrics.summary(),
             "lost": sorted(self.lost),
+            "cycle_errors": self.cycle_errors,
             "vehicles": {
                 s.name: {
                     "sysid": s.sysid,

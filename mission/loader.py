@@ -72,7 +72,7 @@ _VEHICLE_KEYS = (
 )  # fmt: skip
 _FORMATION_KEYS = (
     "gains", "max_speed", "max_accel", "approach_accel", "response_time", "max_climb",
-    "integrator_limit", "integrator_zone", "course", "course_rate_window",
+    "integrator_limit", "integrator_zone", "course", "course_rate_window", "course_tau",
     "estimate_tau", "accel_feedforward", "lead_time", "yaw", "min_spacing",
 )  # fmt: skip
 _GAINS_KEYS = ("forward", "lateral", "vertical")
@@ -86,7 +86,8 @@ _SEGMENT_KEYS = {
     "turn": ("type", "duration", "rate", "radius", "direction", "ramp", "label"),
 }
 _GCS_KEYS = (
-    "links", "sysid", "rate", "telemetry_rate", "stale_timeout", "connect_timeout", "setpoint_loss",
+    "links", "sysid", "rate", "telemetry_rate", "stale_timeout", "connect_timeout",
+    "prepare_timeout", "setpoint_loss",
 )  # fmt: skip
 
 #: Leader speeds below this are "stopped" for the profile checks, m/s.
@@ -612,6 +613,7 @@ def _formation(top: _Map) -> Formation:
         course_freeze_speed=freeze,
         course_max_rate=max_rate,
         estimate_tau=m.read("estimate_tau", _num(gt=0, unit="s"), d.estimate_tau),
+        course_tau=m.read("course_tau", _num(ge=0, le=5, unit="s"), d.course_tau),
         accel_feedforward=m.read("accel_feedforward", _boolean, d.accel_feedforward),
         lead_time=m.read("lead_time", _num(ge=0, le=1, unit="s"), d.lead_time),
         course_rate_window=m.read(
@@ -975,5 +977,6 @@ def _gcs(top: _Map) -> Gcs:
         telemetry_rate=telemetry_rate,
         stale_timeout=stale_timeout,
         connect_timeout=m.read("connect_timeout", _num(ge=0, unit="s"), d.connect_timeout),
+        prepare_timeout=m.read("prepare_timeout", _num(ge=0, unit="s"), d.prepare_timeout),
         setpoint_loss=m.read("setpoint_loss", _choice(LOSS_ACTIONS), d.setpoint_loss),
     )

@@ -190,6 +190,9 @@ class Gcs:
     stale_timeout: float = 0.5
     #: Give up waiting for mission vehicles after this long, s (0: wait forever).
     connect_timeout: float = 120.0
+    #: Give up bringing the vehicles up (streams, arm, climb) after this long, s (0: never):
+    #: those in the air hold, and the flight ends as failed.
+    prepare_timeout: float = 180.0
     #: What a vehicle does by itself when its setpoints stop ("hold" or "land"): set at
     #: bring-up where the autopilot makes it a parameter (PX4's offboard-loss action,
     #: which is Return otherwise); ArduCopter always brakes and holds in GUIDED.

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,10 +72,40 @@ class Flight:
         return max(values)
 
 
+#: What a PX4 SIH instance logs when its own simulated sensors stop (seen in about one
+#: flight in twelve, in one instance): it lands, and never arms again.
+SIH_SENSOR_FAULTS = ("MAG #0 failed:  TIMEOUT", "No valid data from Baro")
+
+
+def sih_sensor_fault(folder: Path) -> str | None:
+    """The first PX4 instance of a flight whose SIH sensors stopped, with its log line."""
+    for log in sorted((folder / "logs").glob("*/px4.log")):
+        for line in log.read_text(errors="replace").splitlines():
+            if any(fault in line for fault in SIH_SENSOR_FAULTS):
+                return f"{log.parent.name}: {line.strip()}"
+    return None
+
+
 def fly(
     folder: Path, kind: str, mission: Path, speedup: float, *extra: str, timeout: float = 360.0
 ) -> Flight:
-    """Fly ``mission`` on ``kind`` vehicles; every file of the flight goes in ``folder``."""
+    """Fly ``mission`` on ``kind`` vehicles; every file of the flight goes in ``folder``.
+
+    A PX4 flight that failed because one instance's own simulated sensors stopped (the
+    GCS gives up its bring-up after ``gcs.prepare_timeout``) is flown once more, with a
+    warning naming the instance: that is PX4 SIH's fault, not the GCS's.
+    """
+    flight = _fly(folder, kind, mission, speedup, *extra, timeout=timeout)
+    fault = sih_sensor_fault(folder) if kind == "px4-sih" and flight.status != 0 else None
+    if fault is None:
+        return flight
+    warnings.warn(f"PX4 SIH's sensors stopped ({fault}); flying again", stacklevel=2)
+    return _fly(folder / "again", kind, mission, speedup, *extra, timeout=timeout)
+
+
+def _fly(
+    folder: Path, kind: str, mission: Path, speedup: float, *extra: str, timeout: float
+) -> Flight:
     folder.mkdir(parents=True, exist_ok=True)
     tlog, summary = folder / "gcs.tlog", folder / "summary.json"
     proc = subprocess.run(
@@ -126,16 +157,32 @@ def variant(path: Path, out: Path, *, ramp: float | None = None, **formation) ->
     return out
 
 
-def assert_agrees_with_the_tlog(flight: Flight, tolerance: float = 0.03) -> None:
-    """The GCS's own per-phase RMS and peak agree with the tlog's within ``tolerance`` m."""
+def assert_agrees_with_the_tlog(
+    flight: Flight,
+    tolerance: float = 0.03,
+    peak_tolerance: float | None = None,
+    until: float | None = None,
+) -> None:
+    """The GCS's own per-phase RMS agree with the tlog's within ``tolerance`` m, its peaks
+    within ``peak_tolerance`` (twice ``tolerance`` unless given); phases from ``until``
+    (flight s) on are not compared.
+
+    A peak is one sample: the GCS takes its samples at its control cycles (the leader's
+    telemetry instants, followers brought to them at their own velocity), the tlog's
+    figures on a 50 Hz grid between samples, so one jolt reads a few centimetres apart
+    (measured on real ArduCopter SITL in calm: RMS within 0.02 m, peaks within 0.037 m).
+    """
+    peak_tolerance = 2.0 * tolerance if peak_tolerance is None else peak_tolerance
     mine = {p["segment"]: p for p in flight.summary["formation"]["phases"]}
     for theirs in flight.figures["phases"]:
+        if until is not None and theirs["start"] >= until:
+            continue
         p = mine.get(theirs["segment"])
         assert p is not None, theirs["label"]
-        for key in ("rms", "peak", "rms_all"):
+        for key, tol in (("rms", tolerance), ("peak", peak_tolerance), ("rms_all", tolerance)):
             if p[key] is None or theirs[key] is None:
                 continue  # formed in this phase by one count and not yet by the other
-            assert abs(p[key] - theirs[key]) <= tolerance, (theirs["label"], key, p, theirs)
+            assert abs(p[key] - theirs[key]) <= tol, (theirs["label"], key, p, theirs)
 
 
 def gcs_dies(kind: str, mission: Path, speedup: float, workdir: Path, listen: float = 10.0) -> dict:

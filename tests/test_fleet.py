@@ -307,6 +307,30 @@ def test_origin_from_home_position_when_gps_global_origin_never_comes() -> None:
     np.testing.assert_allclose(fleet.vehicles[2].common_pos, TRUTH[1], atol=1e-4)
 
 
+def test_a_provisional_home_is_replaced_by_the_next_until_the_origin_is_reported() -> None:
+    """PX4 reports a home at local (0, 0, 0) from its first GPS fix, before its EKF has an
+    origin (here 0.7 m off), then the real one: the newest home stands in for the origin
+    until GPS_GLOBAL_ORIGIN arrives, and is not used after it."""
+    fleet, sims = sim_fleet(ORIGINS, REF)
+    sim, truth = sims[1], TRUTH[1]
+    state = fleet.vehicles[sim.sysid]
+    for s_, t_ in zip(sims, TRUTH, strict=True):
+        if s_ is not sim:
+            fleet.handle(s_.gps_origin(), now=0.5)
+            fleet.handle(s_.at(t_), now=0.5)
+    early = Geodetic(*geo.geodetic_of(REF, np.add(ORIGINS[1], (0.5, 0.5, -0.7))))
+    fleet.handle(wire(home_position(early, (0.0, 0.0, 0.0)), sim.sysid), now=1.0)
+    fleet.handle(sim.at(truth), now=1.0)
+    assert np.linalg.norm(state.common_pos - truth) > 0.5  # the provisional home is off
+    fleet.handle(sim.home(np.add(ORIGINS[1], (0.4, -0.3, 0.0))), now=2.0)
+    np.testing.assert_allclose(state.common_pos, truth, atol=6e-3)
+    assert not state.origin_reported
+    fleet.handle(sim.gps_origin(), now=3.0)
+    assert state.origin_reported
+    fleet.handle(wire(home_position(early, (0.0, 0.0, 0.0)), sim.sysid), now=4.0)
+    np.testing.assert_allclose(state.common_pos, truth, atol=1e-4)
+
+
 def test_the_missions_origin_override_wins_over_gps_origins() -> None:
     override = (3.0, -2.0, 0.0)
     fleet = Fleet(make_mission([None, override, None], REF))

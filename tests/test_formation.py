@@ -286,30 +286,34 @@ def test_course_is_frozen_at_low_speed_with_hysteresis():
     rng = np.random.default_rng(1)
     state = LawState()
     yaw = 0.7
-    for k in range(200):  # hovering leader, noisy velocity: the course must not move
+    t = 0.0
+    for _ in range(200):  # hovering leader, noisy velocity: the course must not move
         lv = np.append(rng.normal(0, 0.2, 2), 0.0)
-        cmd, state = law.step(P, state, Leader(0.05 * k, lp, lv, yaw), followers(on_slots(lp, yaw)))
+        cmd, state = law.step(P, state, Leader(t, lp, lv, yaw), followers(on_slots(lp, yaw)))
+        t += 0.05
         assert cmd.course == pytest.approx(yaw)
         assert cmd.course_rate == 0.0
-    # speeds between the thresholds do not make it trusted ...
-    cmd, state = law.step(
-        P, state, Leader(10.0, lp, np.array([0.0, 0.8, 0.0]), yaw), followers(on_slots(lp, yaw))
-    )
-    assert cmd.course == pytest.approx(yaw)
+
+    def hold(vel, steps=20):
+        nonlocal state, t
+        for _ in range(steps):
+            cmd, state = law.step(P, state, Leader(t, lp, np.array(vel), yaw),
+                                  followers(on_slots(lp, yaw)))  # fmt: skip
+            t += 0.05
+        return cmd.course
+
+    # one sample above the trust speed does not make it trusted (the speed is filtered) ...
+    assert hold([0.0, 1.5, 0.0], steps=1) == pytest.approx(yaw)
+    assert hold([0.0, 0.2, 0.0]) == pytest.approx(yaw)
+    # ... nor do speeds between the thresholds, held ...
+    assert hold([0.0, 0.8, 0.0]) == pytest.approx(yaw)
     # ... above the trust speed it follows the velocity ...
-    cmd, state = law.step(
-        P, state, Leader(10.05, lp, np.array([0.0, 1.2, 0.0]), yaw), followers(on_slots(lp, yaw))
-    )
-    assert cmd.course == pytest.approx(math.pi / 2)
+    assert hold([0.0, 1.2, 0.0]) == pytest.approx(math.pi / 2)
     # ... and stays trusted down to the freeze speed
-    cmd, state = law.step(
-        P, state, Leader(10.1, lp, np.array([0.6, 0.0, 0.0]), yaw), followers(on_slots(lp, yaw))
-    )
-    assert cmd.course == pytest.approx(0.0)
-    cmd, state = law.step(
-        P, state, Leader(10.15, lp, np.array([0.0, 0.4, 0.0]), yaw), followers(on_slots(lp, yaw))
-    )
-    assert cmd.course == pytest.approx(0.0)
+    assert hold([0.6, 0.0, 0.0]) == pytest.approx(0.0)
+    # ... below which it is frozen
+    assert hold([0.3, 0.0, 0.0]) == pytest.approx(0.0)
+    assert hold([0.0, 0.4, 0.0]) == pytest.approx(0.0)
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
@@ -435,3 +439,37 @@ def test_the_course_filter_follows_a_turn_without_lag_and_smooths_a_noisy_veloci
             raw.append(noisy - psi)
     assert abs(np.mean(errors)) < 0.01  # no lag
     assert np.std(errors) < np.std(raw) / 3
+
+
+def test_course_weight_falls_from_one_at_trust_speed_to_zero_at_freeze_speed():
+    p = Formation()  # trust 1.0 m/s, freeze 0.5 m/s
+    assert law.course_weight(p, 2.0) == 1.0
+    assert law.course_weight(p, 1.0) == 1.0
+    assert law.course_weight(p, 0.75) == pytest.approx(0.25)
+    assert law.course_weight(p, 0.5) == 0.0
+    assert law.course_weight(p, 0.1) == 0.0
+
+
+def test_a_leader_slowing_to_a_stop_leaves_the_frame_where_it_flew():
+    """Decelerating from 2 m/s to a stop, the leader's velocity direction swings as it slows
+    (20° at rest, 10° at the freeze speed: wind, an EKF): the frame stays within a few
+    degrees of the course flown, while at full speed the same direction is followed."""
+    lp = np.array([0.0, 0.0, -3.0])
+
+    def fly(speeds):
+        state = LawState()
+        for k, v in enumerate(speeds):
+            swing = math.radians(20.0) * max(0.0, 1.0 - v)  # grows as the leader slows
+            lv = v * np.array([math.cos(swing), math.sin(swing), 0.0])
+            cmd, state = law.step(P, state, Leader(0.05 * k, lp, lv, 0.0),
+                                  followers(on_slots(lp, 0.0)))  # fmt: skip
+        return cmd.course
+
+    stopping = fly(np.concatenate([np.full(20, 2.0), np.linspace(2.0, 0.0, 100), np.zeros(20)]))
+    assert abs(math.degrees(stopping)) < 5.0  # half the swing at the freeze speed
+    # the same direction at speed (the swing of 0.55 m/s, flown at 1.5 m/s) is followed
+    state = LawState()
+    lv = 1.5 * np.array([math.cos(math.radians(9.0)), math.sin(math.radians(9.0)), 0.0])
+    for k in range(60):
+        cmd, state = law.step(P, state, Leader(0.05 * k, lp, lv, 0.0), followers(on_slots(lp, 0.0)))
+    assert math.degrees(cmd.course) == pytest.approx(9.0, abs=0.1)

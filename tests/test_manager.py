@@ -145,6 +145,32 @@ def test_an_older_px4_gets_com_obl_act_and_one_with_neither_is_never_armed(caplo
     assert any("cannot set its setpoint-loss action" in m for m in caplog.messages)
 
 
+def test_a_vehicle_never_ready_ends_the_bring_up_with_the_others_holding():
+    """gcs.prepare_timeout: a follower that can never be armed (a PX4 that confirms no
+    setpoint-loss action) does not keep the fleet waiting forever. The GCS names it with
+    the step it is stuck at, every vehicle in the air holds, and the flight fails."""
+
+    def no_loss_action(sim):
+        sim.autopilots[1].params.pop("COM_OBL_RC_ACT", None)
+
+    rec = Recorder()
+    mission = short(seconds=2.0, gcs=replace(PAPER.gcs, prepare_timeout=25.0))
+    result = fly_offline(
+        mission, flavour="px4", on_frame=lambda sim, st: (no_loss_action(sim), rec(sim, st)),
+        limit=60.0,
+    )  # fmt: skip
+    summary = result.summary
+    assert summary["phase"] == "done" and result.station.manager.formation_start is None
+    assert summary["end_reason"].startswith("not ready within 25 s: follower1 (2) at loss-action")
+    assert exit_status(summary)[0] == 1
+    last = rec.rows[-1]
+    assert last["t"] < 40.0  # ended soon after the timeout, not at the run's limit
+    airborne = [i for i in range(5) if last["armed"][i]]
+    assert airborne and 1 not in airborne
+    assert all(last["modes"][i] == HOLD["px4"] for i in airborne)
+    assert all(np.linalg.norm(last["vel"][i]) < 0.3 for i in airborne)
+
+
 def test_arducopter_mode_overridden_after_boot_is_set_again():
     rec = Recorder()
     options = Options(estimate_delay=6.0, mode_override_time=4.0)
@@ -190,6 +216,76 @@ def test_stale_leader_makes_followers_hold_until_it_is_back():
     assert np.all(np.linalg.norm(end["vel"][1:, :2], axis=1) < 0.2)
     # the formation is back within 0.3 m some seconds after the leader returns
     assert np.all(rec.at(gap[1] + 10.0)["errors"] < 0.3)
+
+
+def test_a_leader_whose_time_goes_back_restarts_the_law_and_the_formation_flies_on(caplog):
+    """A leader's time_boot_ms starting again from zero in flight (the law refuses time
+    that goes backwards): the law restarts on the new time, no cycle fails, and the
+    followers keep their slots."""
+    rec = Recorder()
+    reset = {}
+
+    def on_frame(sim, station):
+        rec(sim, station)
+        t_rel = rec.rows[-1]["t_rel"]
+        if t_rel is not None and t_rel >= 6.0 and not reset:
+            reset["t"] = sim.t
+            sim.endpoints[0]._ms = lambda t: round((t - reset["t"]) * 1000.0) & 0xFFFFFFFF
+
+    with caplog.at_level("INFO", logger="gcs.manager"):
+        result = fly_offline(short(seconds=15.0), on_frame=on_frame)
+    assert result.summary["phase"] == "done" and result.summary["cycle_errors"] == 0
+    assert "leader's time went back" in caplog.text
+    after = rec.between(6.5, 14.5)
+    assert after and max(np.nanmax(r["errors"]) for r in after) < 0.3
+
+
+def test_a_leader_taken_out_of_guided_makes_the_followers_hold(caplog):
+    """Someone switches the leader to LOITER (an RC pilot, another GCS, a reboot): its
+    state no longer follows the GCS's script, so the followers hold as soon as its next
+    HEARTBEAT (1 Hz) shows the mode."""
+    rec = Recorder()
+    switched = {}
+
+    def on_frame(sim, station):
+        rec(sim, station)
+        t_rel = rec.rows[-1]["t_rel"]
+        if t_rel is not None and t_rel >= 6.0 and not switched:
+            switched["t"] = t_rel
+            sim.autopilots[0].set_mode(sim.t, HOLD["ardupilot"])
+
+    with caplog.at_level("INFO", logger="gcs.manager"):
+        fly_offline(short(seconds=12.0), on_frame=on_frame)
+    assert "leader is out of its guided mode: followers hold" in caplog.text
+    for row in rec.between(7.1, 9.0):
+        for sp in row["setpoint_vel"][1:]:
+            assert sp is not None and np.allclose(sp, 0.0)
+
+
+def test_a_failing_cycle_holds_every_follower_within_half_a_second(monkeypatch, caplog):
+    """The law raising on every cycle (any bug) leaves no follower on its last command:
+    zero velocity from the first failed cycle, the failure logged once and counted."""
+    import gcs.manager
+
+    rec = Recorder()
+    real_step = gcs.manager.formation.step
+
+    def failing_step(*args, **kw):
+        t_rel = rec.rows[-1]["t_rel"] if rec.rows else None
+        if t_rel is not None and t_rel >= 5.0:
+            raise RuntimeError("injected")
+        return real_step(*args, **kw)
+
+    monkeypatch.setattr(gcs.manager.formation, "step", failing_step)
+    with caplog.at_level("INFO", logger="gcs.manager"):
+        result = fly_offline(short(seconds=10.0), on_frame=rec)
+    assert result.summary["cycle_errors"] > 50
+    assert caplog.text.count("formation cycle failed: followers hold") == 1
+    assert not np.allclose(rec.at(4.9)["setpoint_vel"][1], 0.0)  # flying before
+    for row in rec.between(5.5, 9.9):  # (the flight ends at 10 s)
+        for sp in row["setpoint_vel"][1:]:
+            assert sp is not None and np.allclose(sp, 0.0)
+    assert np.all(np.linalg.norm(rec.at(9.9)["vel"][1:, :2], axis=1) < 0.2)
 
 
 def test_follower_drop_out_is_reported_held_and_rejoins(caplog):
