@@ -129,15 +129,6 @@ def udp_port_free(port: int, host: str = "127.0.0.1") -> bool:
     return True
 
 
-def tcp_port_free(port: int, host: str = "127.0.0.1") -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind((host, port))
-        except OSError:
-            return False
-    return True
-
-
 def free_udp_port(host: str = "127.0.0.1") -> int:
     """A UDP port on ``host`` that is free now."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

@@ -266,13 +266,18 @@ def hover_in_setpoint_mode(c: Client) -> None:
         raise ProbeError(f"not in the setpoint mode: custom_mode {c.mode()}")
 
 
+def hovering(c: Client) -> None:
+    """From boot to a steady hover in GUIDED / OFFBOARD: connected, ready, taken off."""
+    connect(c)
+    wait_ready(c)
+    take_off(c)
+    hover_in_setpoint_mode(c)
+
+
 def velocity_step(kind: str, workdir: Path, speedup: float, flavour: str = "ardupilot") -> dict:
     """The 0→2 m/s north step and the stop, from a 3 m hover (see the module docstring)."""
     with Vehicle(kind, workdir, speedup, flavour) as c:
-        connect(c)
-        wait_ready(c)
-        take_off(c)
-        hover_in_setpoint_mode(c)
+        hovering(c)
         t0 = c.t
         c.stream(8.0, vel=(2.0, 0.0, 0.0))
         t1 = c.t
@@ -343,10 +348,7 @@ def protocol(kind: str, workdir: Path, speedup: float, flavour: str = "ardupilot
 def setpoint_loss(kind: str, workdir: Path, speedup: float, flavour: str = "ardupilot") -> dict:
     """1 m/s north then silence; then a moving position + velocity target, then silence."""
     with Vehicle(kind, workdir, speedup, flavour) as c:
-        connect(c)
-        wait_ready(c)
-        take_off(c)
-        hover_in_setpoint_mode(c)
+        hovering(c)
         c.stream(4.0, vel=(1.0, 0.0, 0.0))
         out = {"velocity": _silence(c, 8.0)}
         if c.mode() != GUIDED[c.flavour]:

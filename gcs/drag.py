@@ -20,7 +20,7 @@ PX4 takes a setpoint's acceleration as pure feedforward to its velocity
 controller, whose slow integrator is otherwise left to find the drag (on the
 SIH airframe, 1 m/s² per m/s, a velocity step creeps for seconds); the GCS
 adds k × commanded velocity to the acceleration it sends such a vehicle
-(gcs/formation.py, gcs/manager.py). Pure: numbers in, numbers out.
+(``feedforward``, applied by gcs/manager.py). Pure: numbers in, numbers out.
 """
 
 from __future__ import annotations
@@ -43,6 +43,15 @@ NOISE = 0.3
 WINDOW = 0.5
 #: Windows with a larger tilt are skipped (not the regime of the model), rad.
 MAX_TILT = math.radians(35.0)
+
+
+def feedforward(acc: np.ndarray, vel: np.ndarray, k: np.ndarray | float) -> np.ndarray:
+    """The acceleration setpoint (..., 3), NED m/s², for an autopilot that takes it as
+    pure feedforward: ``acc`` plus what holds the horizontal velocity ``vel`` (..., 3)
+    against the linear drag ``k`` (1/s, per row) of the airframe."""
+    out = np.array(acc, dtype=float)
+    out[..., :2] += np.asarray(k, dtype=float)[..., None] * vel[..., :2]
+    return out
 
 
 def specific_force(roll: float, pitch: float, yaw: float) -> np.ndarray:

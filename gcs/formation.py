@@ -99,17 +99,13 @@ class Followers:
     """The followers' states, common frame NED: ``pos`` and ``vel`` (M, 3), ``slots`` (M, 3).
 
     ``fresh`` (M,) says which followers have current telemetry; the others
-    get no command and their integrators reset when they come back. ``drag``
-    (M,) 1/s is each follower's linear drag where its autopilot takes the
-    setpoint's acceleration as pure feedforward (PX4), else 0: the law adds
-    drag × commanded velocity to the acceleration it sends.
+    get no command and their integrators reset when they come back.
     """
 
     pos: np.ndarray
     vel: np.ndarray
     slots: np.ndarray
     fresh: np.ndarray
-    drag: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -275,7 +271,6 @@ def step(
             f"follower arrays must be (M, 3): pos {pos.shape}, vel {vel.shape}, slots {slots.shape}"
         )
     fresh = np.asarray(followers.fresh, dtype=bool).reshape(m)
-    drag = np.zeros(m) if followers.drag is None else np.asarray(followers.drag, dtype=float)
     fresh = fresh & np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1)
     dt = leader.t - st.t if st.started else 0.0
     if dt < 0:
@@ -354,9 +349,6 @@ def step(
     if p.accel_feedforward:
         # a_L + ψ̈ R J s_i − ψ̇² R s_i
         acc_cmd[:, :2] = f_acc[:2] + f_racc * (s @ (r @ J).T) - f_rate * f_rate * (s @ r.T)
-        # what an autopilot taking the acceleration as pure feedforward (PX4) must add to
-        # hold the commanded velocity against its airframe's drag
-        acc_cmd[:, :2] += drag[:, None] * cmd
         acc_cmd[over] = 0.0
     vel_cmd[~fresh] = 0.0
     acc_cmd[~fresh] = 0.0

@@ -50,7 +50,7 @@ from enum import Enum
 import numpy as np
 
 from gcs import autopilots as ap
-from gcs import formation
+from gcs import drag, formation
 from gcs.fleet import Fleet, VehicleState
 from gcs.metrics import FlightMetrics
 from mission.model import Mission
@@ -414,15 +414,19 @@ class Manager:
             self.params,
             self.law_state,
             formation.Leader(leader.boot_time, leader_pos, leader.local_vel, leader.yaw),
-            formation.Followers(pos, vel, self.slots, fresh, self._drags()),
+            formation.Followers(pos, vel, self.slots, fresh),
             self._plan(now),
         )
         self.last_command = cmd
+        # a saturated command carries no acceleration: no drag to hold either
+        held = cmd.valid & ~cmd.saturated
+        accel = cmd.acc.copy()
+        accel[held] = drag.feedforward(accel[held], cmd.vel[held], self._drags()[held])
         out: list[Outgoing] = []
         ms = self._ms(now)
         for i, f in enumerate(self.followers):
             if cmd.valid[i]:
-                acc = cmd.acc[i] if self.params.accel_feedforward else None
+                acc = accel[i] if self.params.accel_feedforward else None
                 yaw = None if math.isnan(cmd.yaw[i]) else float(cmd.yaw[i])
                 msg = ap.velocity_setpoint(f.sysid, ms, cmd.vel[i], acc, yaw)
             else:
@@ -741,7 +745,7 @@ class Manager:
             pos[:2] += self.profile.path(t_rel)
             vel = np.array([c.vel[0], c.vel[1], 0.0])
             acc = np.array([c.acc[0], c.acc[1], 0.0])
-            acc = acc + self._drag(leader) * vel
+            acc = drag.feedforward(acc, vel, self._drag(leader))
             out.append((leader.sysid, ap.trajectory_setpoint(leader.sysid, ms, pos, vel, acc)))
             self._leader_cmd = vel
         if not self._leader_in_hand(now):

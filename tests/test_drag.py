@@ -5,7 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from gcs.drag import DragEstimate, G, specific_force
+from gcs import formation as law
+from gcs.drag import DragEstimate, G, feedforward, specific_force
+from mission.model import Formation
 
 
 def attitude_for(force: np.ndarray, yaw: float = 0.0) -> tuple[float, float, float]:
@@ -82,3 +84,17 @@ def test_non_finite_and_steep_samples_are_ignored():
     est.attitude(0.1, 0.0, -1.2, 0.0)  # 69 degrees: not the model's regime
     est.velocity(0.2, np.array([math.nan, 0.0]))
     assert est.samples == 0 and est.k == 0.0
+
+
+def test_drag_is_fed_forward_on_the_commanded_velocity():
+    """What the GCS sends a PX4 follower: the law's acceleration plus drag x velocity."""
+    slots = np.array([[-2.0, -2.0, 0.0], [-2.0, 2.0, 0.0], [-4.0, -4.0, 0.0], [-4.0, 4.0, 0.0]])
+    lp = np.array([0.0, 0.0, -3.0])
+    lv = np.array([2.0, 0.0, 0.0])
+    f = law.Followers(lp + slots, np.tile(lv, (4, 1)), slots, np.ones(4, bool))
+    cmd, _ = law.step(Formation(), law.LawState(), law.Leader(0.0, lp, lv, 0.0), f)
+    drag = np.array([0.0, 0.5, 1.0, 2.0])
+    acc = feedforward(cmd.acc, cmd.vel, drag)
+    assert np.allclose(acc[:, 0], drag * cmd.vel[:, 0])
+    assert np.allclose(acc[:, 1], 0.0)
+    assert np.array_equal(acc[:, 2], cmd.acc[:, 2])

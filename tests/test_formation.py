@@ -254,17 +254,6 @@ def test_a_plan_is_fed_forward_instead_of_the_measured_leader():
     assert np.allclose(measured.vel[:, :2], lagging[:2])
 
 
-def test_drag_is_fed_forward_on_the_commanded_velocity():
-    lp = np.array([0.0, 0.0, -3.0])
-    lv = np.array([2.0, 0.0, 0.0])
-    pos = on_slots(lp, 0.0)
-    drag = np.array([0.0, 0.5, 1.0, 2.0])
-    f = Followers(pos, np.tile(lv, (4, 1)), SLOTS, np.ones(4, bool), drag)
-    cmd, _ = law.step(P, LawState(), Leader(0.0, lp, lv, 0.0), f)
-    assert np.allclose(cmd.acc[:, 0], drag * cmd.vel[:, 0])
-    assert np.allclose(cmd.acc[:, 1], 0.0)
-
-
 def test_integrator_resets_when_a_follower_rejoins():
     lp = np.array([0.0, 0.0, -3.0])
     pos = on_slots(lp, 0.0) + np.array([0.4, 0.0, 0.0])

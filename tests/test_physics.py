@@ -22,7 +22,7 @@ def run(state, throttle, frames=("x",), steps=1000, dt=0.001):
     thr = np.broadcast_to(np.asarray(throttle, dtype=float), (n, 4)).copy()
     for _ in range(steps):
         physics.rk4_step(
-            state, thr, alloc, P.as_array(), physics.still_air(len(state), P), dt, landed
+            state, thr, alloc, P.as_array(), physics.airframe_drag(len(state), P), dt, landed
         )
     return state, landed
 
@@ -176,7 +176,7 @@ def test_batch_equals_one_at_a_time(n, seed):
     landed = np.zeros(n, dtype=np.bool_)
     for _ in range(200):
         physics.rk4_step(
-            batch, thr, alloc, P.as_array(), physics.still_air(len(batch), P), 0.001, landed
+            batch, thr, alloc, P.as_array(), physics.airframe_drag(len(batch), P), 0.001, landed
         )
     for i in range(n):
         one = s0[i : i + 1].copy()
@@ -186,7 +186,7 @@ def test_batch_equals_one_at_a_time(n, seed):
                 thr[i : i + 1],
                 alloc[i : i + 1],
                 P.as_array(),
-                physics.still_air(1, P),
+                physics.airframe_drag(1, P),
                 0.001,
                 landed[:1],
             )

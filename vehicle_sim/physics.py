@@ -20,9 +20,8 @@ Equations:
   nor over-speeds); throttle σ in [0, 1];
 * control allocation, eqs. (2) '+' and (3) 'x': ``[f, τx, τy, τz] = A ω²``;
 * rigid body, eq. (4), written in the world frame (the drag term is isotropic,
-  so ``R (K_drag ᵇv) = K_drag ᵉv``): ``dv/dt = g e3 − (f/m) R e3 − K_drag (v − w)``
-  with ``w`` the wind (world NED, m/s; zero in the paper) and ``K_drag`` per
-  vehicle (the paper's 0.0013 /s by default; an airframe of a real stack's
+  so ``R (K_drag ᵇv) = K_drag ᵉv``): ``dv/dt = g e3 − (f/m) R e3 − K_drag v``
+  with ``K_drag`` per vehicle (the paper's 0.0013 /s by default; an airframe of a real stack's
   simulator can be draggier, see autopilot.py),
   ``dq/dt = ½ q ⊗ (0, ω)``, ``J dω/dt = −ω × Jω + τ``; the gyroscopic moment
   G_a is neglected, as in the paper;
@@ -44,10 +43,6 @@ import numpy as np
 from numba import njit
 
 STATE_SIZE = 17
-#: Columns of the (N, AIR_SIZE) air array: linear drag K_drag (1/s), then the wind (NED, m/s).
-AIR_DRAG = 0
-AIR_WIND = slice(1, 4)
-AIR_SIZE = 4
 POS = slice(0, 3)
 VEL = slice(3, 6)
 QUAT = slice(6, 10)
@@ -128,11 +123,9 @@ def allocation_matrix(params: QuadParams, frame: str) -> np.ndarray:
     raise ValueError(f"unknown frame {frame!r}: expected 'x' or '+'")
 
 
-def still_air(n: int, params: QuadParams) -> np.ndarray:
-    """The air array (N, AIR_SIZE) of ``n`` vehicles with the airframe's drag and no wind."""
-    air = np.zeros((n, AIR_SIZE))
-    air[:, AIR_DRAG] = params.k_drag
-    return air
+def airframe_drag(n: int, params: QuadParams) -> np.ndarray:
+    """Linear drag K_drag (1/s) of ``n`` vehicles of the ``params`` airframe, (N,)."""
+    return np.full(n, params.k_drag)
 
 
 def initial_state(positions: np.ndarray, yaws: np.ndarray) -> np.ndarray:
@@ -163,10 +156,10 @@ def quat_to_dcm(q: np.ndarray, r: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def _derivative(s, throttle, alloc, p, air, ds):
-    """ds = d(state)/dt of one vehicle (17,), throttle (4,) held constant, ``air`` its
-    drag and wind (AIR_SIZE,)."""
-    m, g, kdrag = p[0], p[1], air[AIR_DRAG]
+def _derivative(s, throttle, alloc, p, kdrag, ds):
+    """ds = d(state)/dt of one vehicle (17,), throttle (4,) held constant, ``kdrag`` its
+    linear drag, 1/s."""
+    m, g = p[0], p[1]
     jx, jy, jz = p[3], p[4], p[5]
     c_r, omega_b, t_m = p[6], p[7], p[8]
     omega_max = c_r + omega_b
@@ -195,9 +188,9 @@ def _derivative(s, throttle, alloc, p, air, ds):
     ds[1] = s[4]
     ds[2] = s[5]
     a = f / m
-    ds[3] = -a * bzx - kdrag * (s[3] - air[1])
-    ds[4] = -a * bzy - kdrag * (s[4] - air[2])
-    ds[5] = g - a * bzz - kdrag * (s[5] - air[3])
+    ds[3] = -a * bzx - kdrag * s[3]
+    ds[4] = -a * bzy - kdrag * s[4]
+    ds[5] = g - a * bzz - kdrag * s[5]
     wx, wy, wz = s[10], s[11], s[12]
     ds[6] = 0.5 * (-qx * wx - qy * wy - qz * wz)
     ds[7] = 0.5 * (qw * wx + qy * wz - qz * wy)
@@ -237,11 +230,11 @@ def _ground_contact(s, alloc, p):
 
 
 @njit(cache=True)
-def rk4_step(state, throttle, alloc, p, air, dt, landed):
+def rk4_step(state, throttle, alloc, p, drag, dt, landed):
     """Advance every vehicle by dt seconds (classical RK4), in place.
 
     state (N, 17), throttle (N, 4) in [0, 1], alloc (N, 4, 4), p from
-    ``QuadParams.as_array``, air (N, AIR_SIZE) each vehicle's drag and wind;
+    ``QuadParams.as_array``, drag (N,) each vehicle's linear drag, 1/s;
     ``landed`` (N,) is set True where a vehicle rests on the ground after the step.
     """
     n = state.shape[0]
@@ -254,16 +247,17 @@ def rk4_step(state, throttle, alloc, p, air, dt, landed):
         s = state[i]
         u = throttle[i]
         a = alloc[i]
-        _derivative(s, u, a, p, air[i], k1)
+        kdrag = drag[i]
+        _derivative(s, u, a, p, kdrag, k1)
         for j in range(STATE_SIZE):
             tmp[j] = s[j] + 0.5 * dt * k1[j]
-        _derivative(tmp, u, a, p, air[i], k2)
+        _derivative(tmp, u, a, p, kdrag, k2)
         for j in range(STATE_SIZE):
             tmp[j] = s[j] + 0.5 * dt * k2[j]
-        _derivative(tmp, u, a, p, air[i], k3)
+        _derivative(tmp, u, a, p, kdrag, k3)
         for j in range(STATE_SIZE):
             tmp[j] = s[j] + dt * k3[j]
-        _derivative(tmp, u, a, p, air[i], k4)
+        _derivative(tmp, u, a, p, kdrag, k4)
         for j in range(STATE_SIZE):
             s[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
         qn = math.sqrt(s[6] * s[6] + s[7] * s[7] + s[8] * s[8] + s[9] * s[9])

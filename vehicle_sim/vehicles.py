@@ -19,18 +19,18 @@ from vehicle_sim.physics import QuadParams
 
 
 @njit(cache=False)
-def _advance(state, sp, mode, memory, c, qp, mixer, alloc, air, dt, n_steps, throttle, landed):
+def _advance(state, sp, mode, memory, c, qp, mixer, alloc, drag, dt, n_steps, throttle, landed):
     for _ in range(n_steps):
         control.control_step(state, sp, mode, memory, c, qp, mixer, dt, throttle)
-        physics.rk4_step(state, throttle, alloc, qp, air, dt, landed)
+        physics.rk4_step(state, throttle, alloc, qp, drag, dt, landed)
 
 
 class Vehicles:
     """N simulated quadrotors (world NED, SI units), stepped at a fixed physics rate.
 
     ``state`` (N, 17) is physics.py's layout; ``setpoint`` (N, 11) and
-    ``mode`` (N,) are control.py's; ``air`` (N, 4) each vehicle's drag (1/s)
-    and the wind it flies in (world NED, m/s). Row i is vehicle i in every array.
+    ``mode`` (N,) are control.py's; ``drag`` (N,) each vehicle's linear drag
+    (1/s). Row i is vehicle i in every array.
     """
 
     def __init__(
@@ -68,7 +68,7 @@ class Vehicles:
         self.setpoint[:, control.SP_YAW] = yaws
         self.mode = np.zeros(n, dtype=np.int64)
         self.memory = np.zeros((n, control.MEMORY_SIZE))
-        self.air = physics.still_air(n, self.params)
+        self.drag = physics.airframe_drag(n, self.params)
         self.throttle = np.zeros((n, 4))
         self.landed = positions[:, 2] >= 0.0
         self.time = 0.0
@@ -80,12 +80,7 @@ class Vehicles:
 
     def set_drag(self, i: int, drag: float) -> None:
         """Vehicle i's linear drag, 1/s (its airframe)."""
-        self.air[i, physics.AIR_DRAG] = drag
-
-    @property
-    def wind(self) -> np.ndarray:
-        """The wind each vehicle flies in, world NED, m/s, (N, 3) (a view, writable)."""
-        return self.air[:, physics.AIR_WIND]
+        self.drag[i] = drag
 
     def step(self, n_steps: int = 1) -> None:
         """Advance all vehicles by n_steps physics steps."""
@@ -98,7 +93,7 @@ class Vehicles:
             self.qp,
             self.mixer,
             self.alloc,
-            self.air,
+            self.drag,
             self.dt,
             n_steps,
             self.throttle,
