@@ -100,8 +100,10 @@ class DragEstimate:
             self._vel.popleft()
         t0, v0 = self._vel[0]
         span = t - t0
+        if span < 0.8 * WINDOW:
+            return
         forces = [f for ta, f in self._att if t0 <= ta <= t]
-        if span < 0.8 * WINDOW or len(forces) < 2:
+        if len(forces) < 2:
             return
         v_mean = np.mean([v for _, v in self._vel], axis=0)
         y = np.mean(forces, axis=0) - (self._vel[-1][1] - v0) / span

@@ -311,7 +311,8 @@ def step(
     ff = f_vel[:2] + f_rate * (s @ (r @ J).T)  # v_L + ψ̇ R J s_i
     # conditional integration: near the slot, or where it unwinds the integral (forming
     # from afar winds nothing up, and an integral held over a large error still unwinds)
-    near = (np.hypot(err[:, 0], err[:, 1]) < p.integrator_zone)[:, None]
+    dist = np.hypot(err[:, 0], err[:, 1])
+    near = (dist < p.integrator_zone)[:, None]
     trial = integral + err * dt * (near | (err * integral < 0.0))
     np.clip(trial, -p.integrator_limit, p.integrator_limit, out=trial)
     correction = kp * err + ki * trial  # leader frame
@@ -319,7 +320,6 @@ def step(
     # approach: no faster than a vehicle that reacts after response_time and then brakes
     # at approach_accel can stop from, d = v τ + v²/2a
     a, tau_r = p.approach_accel, p.response_time
-    dist = np.hypot(err[:, 0], err[:, 1])
     cap = np.sqrt((a * tau_r) ** 2 + 2.0 * a * dist) - a * tau_r
     capped = size > cap
     correction[capped] *= (cap[capped] / size[capped])[:, None]

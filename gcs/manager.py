@@ -195,6 +195,11 @@ def _now_position(s: VehicleState, now: float) -> np.ndarray:
     return s.common_pos + s.local_vel * min(s.age(now), MAX_EXTRAPOLATION)
 
 
+def _ready(s: VehicleState, task: _Task) -> bool:
+    """Brought up and placed in the common frame: the formation can start with it."""
+    return task.step == Step.READY and s.origin_offset is not None
+
+
 def _result_name(result: int) -> str:
     entry = mavlink.enums["MAV_RESULT"].get(result)
     return entry.name if entry is not None else f"result {result}"
@@ -361,15 +366,21 @@ class Manager:
                 return self._hold_followers(now)
         return []
 
+    def _out_of_hand(self, s: VehicleState, now: float) -> str | None:
+        """Why a vehicle is out of the GCS's hands — "stale", "disarmed" or "out of its
+        guided mode" (this last only for those the GCS flies) — or None."""
+        if not s.fresh(now, self.gcs.stale_timeout):
+            return "stale"
+        if not s.armed:
+            return "disarmed"
+        if not (self.external_leader and s.vehicle.is_leader) and not self._in_guided(s):
+            return "out of its guided mode"
+        return None
+
     def _leader_in_hand(self, now: float) -> bool:
         """Whether the leader's state can steer the followers: fresh, armed, and (when this
         GCS flies it) in its guided mode. A rebooted or landed leader is none of these."""
-        leader = self.fleet.leader
-        return (
-            leader.fresh(now, self.gcs.stale_timeout)
-            and leader.armed
-            and (self.external_leader or self._in_guided(leader))
-        )
+        return self._out_of_hand(self.fleet.leader, now) is None
 
     def _hold_followers(self, now: float) -> list[Outgoing]:
         """Zero velocity to every follower, kept as its last setpoint."""
@@ -570,7 +581,7 @@ class Manager:
                 self._sequence(s, task, now)
                 if setpoint_due and task.target is not None:
                     out.append((s.sysid, ap.position_setpoint(s.sysid, self._ms(now), task.target)))
-            ready &= task.step == Step.READY and s.origin_offset is not None
+            ready &= _ready(s, task)
         if ready:
             self.formation_start = now
             self.law_state = formation.LawState()
@@ -589,7 +600,7 @@ class Manager:
         stuck = []
         for s in self.fleet.vehicles.values():
             task = self.tasks[s.sysid]
-            if task.step == Step.READY and s.origin_offset is not None:
+            if _ready(s, task):
                 continue
             step = task.step.value if task.step != Step.READY else "origin"
             said = f", last said: {s.texts[-1][2].strip()!r}" if s.texts else ""
@@ -610,20 +621,17 @@ class Manager:
     def _sequence(self, s: VehicleState, task: _Task, now: float) -> None:
         d = self._dialect(s)
         step = task.step
+        # where the sequence goes once the streams (and the loss action) are set
+        after = Step.MODE if d.takeoff_by_command else Step.PRESTREAM
         if step == Step.WAIT:
             self._request_streams(s)
             self._set_step(s, task, Step.STREAMS, now)
         elif step == Step.STREAMS:
             if not self.commands.busy(s.sysid):
-                if d.loss_params:
-                    self._set_step(s, task, Step.LOSS_ACTION, now)
-                else:
-                    self._set_step(
-                        s, task, Step.MODE if d.takeoff_by_command else Step.PRESTREAM, now
-                    )
+                self._set_step(s, task, Step.LOSS_ACTION if d.loss_params else after, now)
         elif step == Step.LOSS_ACTION:
             if self._loss_action_set(s, task, d, now):
-                self._set_step(s, task, Step.MODE if d.takeoff_by_command else Step.PRESTREAM, now)
+                self._set_step(s, task, after, now)
         elif step == Step.PRESTREAM:
             # PX4 needs setpoints streaming before OFFBOARD: hold where it stands
             if s.local_pos is None:
@@ -748,13 +756,9 @@ class Manager:
             acc = drag.feedforward(acc, vel, self._drag(leader))
             out.append((leader.sysid, ap.trajectory_setpoint(leader.sysid, ms, pos, vel, acc)))
             self._leader_cmd = vel
-        if not self._leader_in_hand(now):
+        why = self._out_of_hand(leader, now)
+        if why is not None:
             if not self._leader_stale:
-                why = (
-                    "stale"
-                    if not leader.fresh(now, self.gcs.stale_timeout)
-                    else ("disarmed" if not leader.armed else "out of its guided mode")
-                )
                 log.warning("leader is %s: followers hold", why)
                 self._leader_stale = True
             out += self._hold_followers(now)
@@ -769,21 +773,16 @@ class Manager:
     def _watch_for_losses(self, now: float) -> None:
         """Name a vehicle lost once it has been out of the GCS's hands for LOST_AFTER s."""
         for s in self.fleet.vehicles.values():
-            commanded = not (self.external_leader and s.vehicle.is_leader)
-            ok = s.fresh(now, self.gcs.stale_timeout) and (
-                not commanded or (s.armed and self._in_guided(s))
-            )
-            if ok:
+            why = self._out_of_hand(s, now)
+            if why == "disarmed" and self.external_leader and s.vehicle.is_leader:
+                why = None  # a leader flown by someone else is only watched
+            if why is None:
                 self._trouble_since.pop(s.sysid, None)
                 continue
             since = self._trouble_since.setdefault(s.sysid, now)
             if now - since >= LOST_AFTER and s.name not in self.lost:
                 self.lost.add(s.name)
-                log.warning(
-                    "%s (%d) lost: %s for %.1f s", s.name, s.sysid,
-                    "no telemetry" if not s.fresh(now, self.gcs.stale_timeout)
-                    else "not armed in its guided mode", now - since,
-                )  # fmt: skip
+                log.warning("%s (%d) lost: %s for %.1f s", s.name, s.sysid, why, now - since)
 
     def _hold_altitude(self, s: VehicleState) -> float:
         """Vertical speed that keeps a vehicle at its takeoff altitude, m/s (NED, down +)."""
