@@ -83,8 +83,9 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as scratch:
         tmp = Path(args.out).absolute() if args.out else Path(scratch)
         tmp.mkdir(parents=True, exist_ok=True)
-        flights = [("paper, ramped turn", PAPER, []), ("paper, turn at once", ramp0(tmp), []),
-                   ("paper, ramped, wind", PAPER, WIND), ("paper, at once, wind", ramp0(tmp), WIND),
+        at_once = ramp0(tmp)
+        flights = [("paper, ramped turn", PAPER, []), ("paper, turn at once", at_once, []),
+                   ("paper, ramped, wind", PAPER, WIND), ("paper, at once, wind", at_once, WIND),
                    ("Follow's profile", FOLLOW, [])]  # fmt: skip
         for kind in [args.only] if args.only else list(KINDS):
             for k, (name, mission, extra) in enumerate(flights):

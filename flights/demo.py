@@ -20,8 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from flights.fleets import KINDS
-from flights.fly import environment_args, environment_of, fly
+from flights.fly import environment_of, fly, vehicle_args
 from flights.run import ROOT, complete_run_folder, print_table
 from mission.loader import load_mission
 
@@ -47,18 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="scripts/demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--mission", default=str(PAPER), help="mission file")
     p.add_argument("--speedup", type=float, default=2.0, help="flight clock speed")
-    p.add_argument(
-        "--vehicles",
-        choices=KINDS,
-        default="sim",
-        help="our simulator, or one real SITL instance per mission vehicle",
-    )
-    p.add_argument(
-        "--flavour",
-        choices=["ardupilot", "px4"],
-        help="with --vehicles sim: override the mission's flavours",
-    )
-    environment_args(p)
+    vehicle_args(p)
     p.add_argument("--duration", type=float, help="formation phase length, flight seconds")
     p.add_argument("--runs", default=str(ROOT / "runs"), help="where run folders go")
     args = p.parse_args(argv)

@@ -1,7 +1,7 @@
 """The vehicles of a live flight: our simulator, or one real SITL instance per mission vehicle.
 
 A ``Fleet`` starts the vehicles a mission names and tells the GCS where to
-listen (``links``); ``stop`` ends them, by pid, and waits. Three kinds:
+listen (``start`` returns the links); ``stop`` ends them, by pid, and waits. Three kinds:
 
 * ``sim``: ``python -m vehicle_sim --mission M`` (all vehicles in one process);
 * ``arducopter-sitl``: ArduPilot's own SITL copter (``arducopter``), one
@@ -51,13 +51,18 @@ STOP_GRACE = 5.0
 PX4_API_PORT = 14540
 
 
+def px4_api_port(instance: int) -> int:
+    """The UDP port PX4 SITL instance ``instance``'s offboard/API link sends to."""
+    return PX4_API_PORT + min(instance, 9)
+
+
 class StackNotFound(FileNotFoundError):
     """A real flight stack's binary is not on this machine."""
 
 
 @dataclass(frozen=True)
 class Environment:
-    """Disturbances for the simulated world: wind (ArduPilot SITL only) and GPS noise.
+    """Disturbances for the simulated world: wind (ArduPilot SITL only).
 
     ``wind_speed`` m/s blowing from ``wind_direction`` degrees, with
     ``turbulence`` (ArduPilot's SIM_WIND_TURB, m/s) and the same wind at every
@@ -67,7 +72,6 @@ class Environment:
     wind_speed: float = 0.0
     wind_direction: float = 0.0
     turbulence: float = 0.0
-    gps_noise: float = 0.0
 
     @property
     def calm(self) -> bool:
@@ -81,7 +85,6 @@ class Environment:
             "SIM_WIND_DIR": self.wind_direction,
             "SIM_WIND_TURB": self.turbulence,
             "SIM_WIND_T": 1,
-            "SIM_GPS1_NOISE": self.gps_noise,
         }
 
 
@@ -169,8 +172,6 @@ def die_with_parent() -> None:
 class Fleet:
     """The vehicles of a mission, started as processes; see the module docstring."""
 
-    kind = ""
-
     def __init__(
         self,
         mission: Mission,
@@ -188,7 +189,6 @@ class Fleet:
         self.environment = environment or Environment()
         self.private_network = private_network
         self.procs: list[subprocess.Popen] = []
-        self.links: list[str] = []
 
     def start(self) -> list[str]:
         """Start every vehicle; returns the GCS links to listen on."""
@@ -235,8 +235,6 @@ def _signal_group(proc: subprocess.Popen, sig: int) -> None:
 class SimFleet(Fleet):
     """All of the mission's vehicles in one ``python -m vehicle_sim`` process."""
 
-    kind = "sim"
-
     def __init__(self, *args, flavour: str | None = None, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.flavour = flavour
@@ -251,14 +249,11 @@ class SimFleet(Fleet):
         path = os.pathsep.join(filter(None, (str(ROOT), os.environ.get("PYTHONPATH"))))
         env = dict(os.environ, PYTHONPATH=path)
         self._spawn(args, ROOT, self.workdir / "vehicles.log", env)
-        self.links = [f"udpin:127.0.0.1:{port}"]
-        return self.links
+        return [f"udpin:127.0.0.1:{port}"]
 
 
 class ArduCopterFleet(Fleet):
     """One ArduCopter SITL per mission vehicle, all sending to one GCS UDP port."""
-
-    kind = "arducopter-sitl"
 
     def start(self) -> list[str]:
         binary = find_arducopter()
@@ -284,8 +279,7 @@ class ArduCopterFleet(Fleet):
             if parms:
                 args += ["--defaults", ",".join(parms)]
             self._spawn(args, cwd, cwd / "arducopter.log")
-        self.links = [f"udpin:127.0.0.1:{port}"]
-        return self.links
+        return [f"udpin:127.0.0.1:{port}"]
 
     def _instances(self, n: int) -> list[int]:
         """Instance numbers whose RC-input port (UDP 5501 + 10 N) is free."""
@@ -301,8 +295,6 @@ class ArduCopterFleet(Fleet):
 
 class Px4Fleet(Fleet):
     """One PX4 SIH instance per mission vehicle, each on its offboard/API link."""
-
-    kind = "px4-sih"
 
     def start(self) -> list[str]:
         binary = find_px4()
@@ -330,9 +322,8 @@ class Px4Fleet(Fleet):
             )
             self._spawn([str(binary), "-d", "-i", str(instance), str(etc)], cwd,
                         cwd / "px4.log", env)  # fmt: skip
-            ports.append(PX4_API_PORT + (instance if instance < 10 else 9))
-        self.links = [f"udpin:127.0.0.1:{p}" for p in dict.fromkeys(ports)]
-        return self.links
+            ports.append(px4_api_port(instance))
+        return [f"udpin:127.0.0.1:{p}" for p in dict.fromkeys(ports)]
 
     def _module_links(self, binary: Path) -> Path:
         """A bin folder of ``px4-<module>`` links to the binary, which its start-up scripts call
@@ -356,7 +347,7 @@ class Px4Fleet(Fleet):
             ok = _px4_lock_free(k)
             if ok and not self.private_network:
                 ports = (14580 + k, 18570 + k, 14280 + k, 13030 + k, 19450 + k,
-                         PX4_API_PORT + min(k, 9))  # fmt: skip
+                         px4_api_port(k))  # fmt: skip
                 ok = all(udp_port_free(p) for p in ports)
             if ok:
                 out.append(k)

@@ -125,8 +125,16 @@ def fly(
     return status
 
 
-def environment_args(p: argparse.ArgumentParser) -> None:
-    """The disturbance options shared by scripts/fly and scripts/demo."""
+def vehicle_args(p: argparse.ArgumentParser) -> None:
+    """The vehicle and disturbance options shared by scripts/fly and scripts/demo."""
+    p.add_argument(
+        "--vehicles",
+        choices=KINDS,
+        default="sim",
+        help="our simulator, or one real SITL instance per mission vehicle",
+    )
+    p.add_argument("--flavour", choices=["ardupilot", "px4"],
+                   help="with --vehicles sim: override the mission's flavours")  # fmt: skip
     p.add_argument(
         "--wind",
         type=float,
@@ -152,16 +160,8 @@ def environment_of(args: argparse.Namespace) -> Environment:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m flights.fly", description=__doc__.split("\n\n")[0])
     p.add_argument("mission")
-    p.add_argument(
-        "--vehicles",
-        choices=KINDS,
-        default="sim",
-        help="our simulator, or one real SITL instance per mission vehicle",
-    )
     p.add_argument("--speedup", type=float, default=1.0, help="vehicles' and GCS's clock speed")
-    p.add_argument("--flavour", choices=["ardupilot", "px4"],
-                   help="with --vehicles sim: override the mission's flavours")  # fmt: skip
-    environment_args(p)
+    vehicle_args(p)
     p.add_argument("--network", choices=["auto", "private", "host"], default="auto",
                    help="private: a network namespace of its own (root); auto: private for real "
                    "stacks when root")  # fmt: skip

@@ -33,16 +33,15 @@ from pathlib import Path
 
 import numpy as np
 
-from flights.fleets import make_fleet
+from flights.fleets import ROOT, make_fleet
 from mission.loader import load_mission
 from mission.wire import FrameDecoder, FrameEncoder, Message, mavlink
 
-ROOT = Path(__file__).resolve().parent.parent
 ONE_VEHICLE = ROOT / "mission" / "single_vehicle.yaml"
 GUIDED = {"ardupilot": 4, "px4": 6 << 16}
 PX4_LOITER = (4 << 16) | (3 << 24)
 IGNORE_POS, IGNORE_VEL, IGNORE_ACC = 0b111, 0b111 << 3, 0b111 << 6
-IGNORE_YAW, IGNORE_YAW_RATE = 1 << 10, 1 << 11
+IGNORE_YAW = 1 << 10
 
 
 class ProbeError(RuntimeError):
@@ -194,7 +193,7 @@ class Vehicle:
     def __init__(self, kind: str, workdir: Path, speedup: float, flavour: str = "ardupilot"):
         mission = load_mission(ONE_VEHICLE)
         self.fleet = make_fleet(kind, mission, ONE_VEHICLE, speedup=speedup, workdir=workdir,
-                                flavour=flavour if kind == "sim" else None)  # fmt: skip
+                                flavour=flavour)  # fmt: skip
         port = int(self.fleet.start()[0].rsplit(":", 1)[1])
         self.client = Client(port, speedup)
 

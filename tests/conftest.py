@@ -138,11 +138,12 @@ class Gcs:
 
 def _ack_of(replies: Sequence[Message], command: int) -> Message:
     acks = [m for m in replies if m.get_type() == "COMMAND_ACK" and m.command == command]
-    expected = 2 if command == mavlink.MAV_CMD_DO_SET_MODE and len(acks) == 2 else 1
-    assert len(acks) == expected, f"expected one COMMAND_ACK for {command}, got {replies}"
-    if expected == 2:
+    if command == mavlink.MAV_CMD_DO_SET_MODE and len(acks) == 2:
+        # PX4 answers DO_SET_MODE twice: ACCEPTED for the command, then the result
         assert acks[0].result == mavlink.MAV_RESULT_ACCEPTED
-    return acks[-1]
+        acks = acks[1:]
+    assert len(acks) == 1, f"expected one COMMAND_ACK for {command}, got {replies}"
+    return acks[0]
 
 
 def make_sim(
@@ -165,7 +166,7 @@ def flavour(request: pytest.FixtureRequest) -> str:
 
 def start_sim(*args: str) -> subprocess.Popen[str]:
     """``python -m vehicle_sim ARGS`` as a subprocess (text stdout/stderr pipes) that gets
-    SIGTERM if the test process dies (flights.fly's parent-death hook): no orphans."""
+    SIGTERM if the test process dies (flights.fleets' parent-death hook): no orphans."""
     from flights.fleets import die_with_parent
 
     return subprocess.Popen(

@@ -114,15 +114,7 @@ def _fly(
          "--logs", str(folder / "logs"), *extra],
         cwd=ROOT, capture_output=True, text=True, timeout=timeout,
     )  # fmt: skip
-    output = proc.stdout[-4000:] + proc.stderr[-4000:]
-    assert summary.exists(), f"no summary ({proc.returncode}): {output}"
-    return Flight(
-        json.loads(summary.read_text()),
-        figures(tlog, load_mission(mission)),
-        proc.returncode,
-        output,
-        folder,
-    )
+    return _flight(proc, folder, mission)
 
 
 def demo(runs: Path, kind: str, speedup: float, *extra: str, timeout: float = 360.0) -> Flight:
@@ -133,15 +125,20 @@ def demo(runs: Path, kind: str, speedup: float, *extra: str, timeout: float = 36
          "--runs", str(runs), *extra],
         cwd=ROOT, capture_output=True, text=True, timeout=timeout,
     )  # fmt: skip
+    return _flight(proc, (runs / "latest").resolve(), PAPER)
+
+
+def _flight(proc: subprocess.CompletedProcess, folder: Path, mission: Path) -> Flight:
+    """The finished flight whose gcs.tlog and summary.json are in ``folder``."""
     output = proc.stdout[-4000:] + proc.stderr[-4000:]
-    run = (runs / "latest").resolve()
-    assert (run / "summary.json").exists(), f"no run folder ({proc.returncode}): {output}"
+    summary = folder / "summary.json"
+    assert summary.exists(), f"no summary in {folder} ({proc.returncode}): {output}"
     return Flight(
-        json.loads((run / "summary.json").read_text()),
-        figures(run / "gcs.tlog", load_mission(PAPER)),
+        json.loads(summary.read_text()),
+        figures(folder / "gcs.tlog", load_mission(mission)),
         proc.returncode,
         output,
-        run,
+        folder,
     )
 
 
@@ -199,6 +196,7 @@ def gcs_dies(kind: str, mission: Path, speedup: float, workdir: Path, listen: fl
 
     from flights import netns
     from flights.fleets import make_fleet
+    from mission.connection import parse_connection
     from mission.wire import FrameDecoder
 
     if netns.can_unshare():
@@ -220,9 +218,8 @@ def gcs_dies(kind: str, mission: Path, speedup: float, workdir: Path, listen: fl
         gcs.wait()
         socks = []
         for link in links:
-            host, port = link.split(":")[1], int(link.split(":")[2])
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind((host, port))
+            s.bind(parse_connection(link).address)
             s.setblocking(False)
             socks.append(s)
         decoder = FrameDecoder()

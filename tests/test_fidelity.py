@@ -41,8 +41,8 @@ def measured(request, tmp_path_factory):
 def test_velocity_step_and_takeoff_are_within_15_percent_of_the_real_stack(measured):
     flavour, ours = measured
     real = REAL[flavour]
-    for key in ("t63", "speed_after_2s", "speed_after_8s", "overshoot", "peak_accel",
-                "stop_distance", "pull_back", "takeoff_time", "takeoff_altitude"):  # fmt: skip
+    loss = ("velocity_kept", "position_velocity_kept")  # the setpoint-loss probe's, not run here
+    for key in [k for k in fidelity.DYNAMIC if k not in loss]:
         if key in KNOWN[flavour]:
             continue
         assert fidelity.compare(key, real[key], ours[key]).endswith("ok"), (

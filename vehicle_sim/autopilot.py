@@ -948,21 +948,15 @@ class PX4(Autopilot):
         self._enter(t, self.AUTO_LOITER)
 
     def update_setpoint_watchdog(self, t: float, dt: float) -> None:
-        if self.mode == self.AUTO_RTL:
-            self._return_home(t, dt)
-            return
-        if self.mode != self.OFFBOARD:
-            return
-        sp = self.flight.setpoint
-        if sp is None or t - sp.t > self.params["COM_OF_LOSS_T"].value:
+        if self.mode == self.OFFBOARD and not self.offboard_signal(t):
             action = int(self.params["COM_OBL_RC_ACT"].value)
             self.text(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe activated: no offboard")
             if action in (6, 7):
                 self._disarm(t, "Failsafe: disarming")
                 return
             self._enter(t, self._OFFBOARD_LOSS.get(action, self.AUTO_RTL))
-            if self.mode == self.AUTO_RTL:
-                self._return_home(t, dt)
+        if self.mode == self.AUTO_RTL:
+            self._return_home(t, dt)
 
     def _return_home(self, t: float, dt: float) -> None:
         """Return: a hold point that moves towards home at return_speed, then land there."""
