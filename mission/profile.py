@@ -157,9 +157,7 @@ class LeaderProfile:
 
     def course_rate(self, t: float) -> float:
         """The commanded course rate at ``t``, rad/s, positive right (0 below 0.1 m/s)."""
-        c = self.at(t)
-        v2 = float(c.vel @ c.vel)
-        return float(c.vel[0] * c.acc[1] - c.vel[1] * c.acc[0]) / v2 if v2 > 0.01 else 0.0
+        return _course_rate(self.at(t))
 
     def smoothed_course_rate(self, t: float, half: float) -> tuple[float, float]:
         """The course rate averaged over [t - half, t + half] (rad/s) and the derivative of
@@ -168,8 +166,9 @@ class LeaderProfile:
         across it."""
         if half <= 0.0:
             return self.course_rate(t), 0.0
-        accel = (self.course_rate(t + half) - self.course_rate(t - half)) / (2.0 * half)
-        before, after = self.at(t - half).vel, self.at(t + half).vel
+        first, last = self.at(t - half), self.at(t + half)
+        accel = (_course_rate(last) - _course_rate(first)) / (2.0 * half)
+        before, after = first.vel, last.vel
         if min(np.hypot(*before), np.hypot(*after)) > _MOVING:
             # moving at both ends: the average rate is the course change over the window
             turned = math.atan2(before[0] * after[1] - before[1] * after[0], before @ after)
@@ -199,3 +198,9 @@ class LeaderProfile:
             (p.start, p.start + p.segment.duration, p.segment.label or p.segment.kind)
             for p in self.pieces
         ]
+
+
+def _course_rate(c: LeaderCommand) -> float:
+    """The course rate of a commanded motion, rad/s, positive right (0 below 0.1 m/s)."""
+    v2 = float(c.vel @ c.vel)
+    return float(c.vel[0] * c.acc[1] - c.vel[1] * c.acc[0]) / v2 if v2 > 0.01 else 0.0
