@@ -41,10 +41,13 @@ MAX_ANGLE = 2.0 * math.pi  # rad, |roll|, |pitch|, |yaw| of ATTITUDE (MAVLink: -
 #: one means the vehicle rebooted; a smaller step back is a reordered or
 #: duplicated sample and is ignored (counted in ``out_of_order``), s.
 REBOOT_JUMP = 5.0
-#: How fast a vehicle's clock may fall behind the GCS's (a lockstep simulator
-#: under load runs a few per cent slow) and its samples still be placed by the
-#: lower envelope of their delays, s per s.
+#: How fast a vehicle's clock may fall behind the GCS's beyond the rate measured
+#: (a lockstep simulator under load runs a few per cent slow) and its samples
+#: still be placed by the lower envelope of their delays, s per s.
 CLOCK_DRIFT = 0.05
+#: The rate a vehicle's clock falls behind is measured between the least delays of
+#: consecutive periods this long, s.
+DRIFT_PERIOD = 5.0
 #: A sample is taken to be at most this much older than its arrival, s.
 MAX_LATE = 0.5
 
@@ -73,9 +76,15 @@ class VehicleState:
     position_at: float | None = None
     sample_at: float | None = None
     #: GCS time minus vehicle time of its least delayed samples (their lower
-    #: envelope, allowed to rise CLOCK_DRIFT s per s, and never more than
-    #: MAX_LATE below the newest sample's), s.
+    #: envelope, allowed to rise CLOCK_DRIFT s per s more than ``clock_drift``, and
+    #: never more than MAX_LATE below the newest sample's), s.
     clock_offset: float | None = None
+    #: How fast the vehicle's clock falls behind the GCS's, measured, s per s; from the
+    #: least delay of the current DRIFT_PERIOD (since ``least_since``) and the last one.
+    clock_drift: float = 0.0
+    least_delay: float = 0.0
+    least_since: float = 0.0
+    last_least: float | None = None
     yaw: float = 0.0
     #: Its airframe's linear drag, estimated in flight from ATTITUDE and LOCAL_POSITION_NED
     #: (gcs/drag.py).
@@ -215,9 +224,16 @@ class Fleet:
         # bunch (a loaded machine, a radio) are put back at the instant they were taken.
         lag = now - boot
         if s.clock_offset is None:
-            s.clock_offset = lag
+            s.clock_offset = s.least_delay = lag
+            s.least_since, s.last_least, s.clock_drift = now, None, 0.0
         else:
-            rise = CLOCK_DRIFT * (now - s.position_at)
+            s.least_delay = min(s.least_delay, lag)
+            if now - s.least_since >= DRIFT_PERIOD:
+                if s.last_least is not None:
+                    rate = (s.least_delay - s.last_least) / (now - s.least_since)
+                    s.clock_drift = max(rate, 0.0)
+                s.last_least, s.least_delay, s.least_since = s.least_delay, lag, now
+            rise = (CLOCK_DRIFT + s.clock_drift) * (now - s.position_at)
             s.clock_offset = max(min(s.clock_offset + rise, lag), lag - MAX_LATE)
         s.local_pos, s.local_vel, s.boot_time = pos, vel, boot
         s.position_at = now

@@ -491,6 +491,24 @@ def test_samples_are_placed_when_they_were_taken() -> None:
     assert state.age(200.0) == pytest.approx(MAX_LATE)
 
 
+def test_a_vehicle_clock_running_slow_is_measured_and_its_samples_stay_fresh() -> None:
+    """A lockstep simulator under load (PX4 SIH) can run 5-10 % slower than asked: its
+    delays then grow steadily, faster than CLOCK_DRIFT alone lets the envelope follow,
+    and its samples would age into staleness. The rate is measured and followed."""
+    fleet = Fleet(make_mission())
+    fleet.handle(wire(gps_origin(REF), 2), now=0.0)
+    state = fleet.vehicles[2]
+    rng = np.random.default_rng(1)
+    ages = []
+    for k in range(1200):  # 60 s at 20 Hz of vehicle time, 12 % slow, 0-40 ms in transit
+        now = 10.0 + 0.05 * k / 0.88 + rng.uniform(0.0, 0.04)
+        fleet.handle(wire(local_position(1000 + 50 * k, (0, 0, -3)), 2), now=now)
+        ages.append(state.age(now))
+    assert state.clock_drift == pytest.approx(0.12 / 0.88, abs=0.02)
+    assert max(ages[400:]) < 0.1
+    assert state.fresh(now, 0.5)
+
+
 def test_reordered_and_duplicate_positions_are_ignored() -> None:
     fleet = Fleet(make_mission())
     state = fleet.vehicles[2]
