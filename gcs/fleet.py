@@ -45,9 +45,11 @@ REBOOT_JUMP = 5.0
 #: (a lockstep simulator under load runs a few per cent slow) and its samples
 #: still be placed by the lower envelope of their delays, s per s.
 CLOCK_DRIFT = 0.05
-#: The rate a vehicle's clock falls behind is measured between the least delays of
-#: consecutive periods this long, s.
+#: The rate a vehicle's clock falls behind is the slope of the least delays of
+#: periods this long (s), over the last DRIFT_PERIODS of them: long enough that
+#: a loaded machine's bursts (late, then caught up) do not read as drift.
 DRIFT_PERIOD = 5.0
+DRIFT_PERIODS = 4
 #: A sample is taken to be at most this much older than its arrival, s.
 MAX_LATE = 0.5
 
@@ -80,11 +82,14 @@ class VehicleState:
     #: never more than MAX_LATE below the newest sample's), s.
     clock_offset: float | None = None
     #: How fast the vehicle's clock falls behind the GCS's, measured, s per s; from the
-    #: least delay of the current DRIFT_PERIOD (since ``least_since``) and the last one.
+    #: least delay of the current DRIFT_PERIOD (since ``least_since``) and of the last
+    #: DRIFT_PERIODS ones (``leasts``: (end, least delay), s).
     clock_drift: float = 0.0
     least_delay: float = 0.0
     least_since: float = 0.0
-    last_least: float | None = None
+    leasts: deque[tuple[float, float]] = field(
+        default_factory=lambda: deque(maxlen=DRIFT_PERIODS + 1)
+    )
     yaw: float = 0.0
     #: Its airframe's linear drag, estimated in flight from ATTITUDE and LOCAL_POSITION_NED
     #: (gcs/drag.py).
@@ -225,14 +230,16 @@ class Fleet:
         lag = now - boot
         if s.clock_offset is None:
             s.clock_offset = s.least_delay = lag
-            s.least_since, s.last_least, s.clock_drift = now, None, 0.0
+            s.least_since, s.clock_drift = now, 0.0
+            s.leasts.clear()
         else:
             s.least_delay = min(s.least_delay, lag)
             if now - s.least_since >= DRIFT_PERIOD:
-                if s.last_least is not None:
-                    rate = (s.least_delay - s.last_least) / (now - s.least_since)
-                    s.clock_drift = max(rate, 0.0)
-                s.last_least, s.least_delay, s.least_since = s.least_delay, lag, now
+                s.leasts.append((now, s.least_delay))
+                if len(s.leasts) >= 2:
+                    (t0, d0), (t1, d1) = s.leasts[0], s.leasts[-1]
+                    s.clock_drift = max((d1 - d0) / (t1 - t0), 0.0)
+                s.least_delay, s.least_since = lag, now
             rise = (CLOCK_DRIFT + s.clock_drift) * (now - s.position_at)
             s.clock_offset = max(min(s.clock_offset + rise, lag), lag - MAX_LATE)
         s.local_pos, s.local_vel, s.boot_time = pos, vel, boot
