@@ -13,6 +13,7 @@ import argparse
 import asyncio
 import json
 import logging
+import os
 import signal
 import sys
 from dataclasses import replace
@@ -31,8 +32,10 @@ def parser() -> argparse.ArgumentParser:
             "into the air the way its autopilot (ArduPilot or PX4, from its HEARTBEAT) "
             "wants, flies the followers in formation on the leader with the paper's PI + "
             "feedforward law, then holds or lands. Ctrl-C (SIGINT) or SIGTERM leave every "
-            "vehicle holding. Exit status 0: the flight completed, formed and lost no "
-            "vehicle; 1 otherwise (the summary says why); 2: bad arguments or mission."
+            "vehicle holding. Operator commands, one per line on standard input: move SYSID, "
+            "claims, stop, help (gcs/console.py). Exit status 0: the flight completed, "
+            "formed and lost no vehicle; 1 otherwise (the summary says why); 2: bad "
+            "arguments or mission."
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -118,6 +121,8 @@ async def _run(mission, args) -> dict:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
+    commands: asyncio.Queue[str] = asyncio.Queue()
+    _read_lines(loop, sys.stdin, commands)
     return await run_live(
         mission,
         links=args.listen,
@@ -127,7 +132,31 @@ async def _run(mission, args) -> dict:
         stop=stop,
         status=None if args.quiet else sys.stdout,
         progress=args.progress,
+        commands=commands,
     )
+
+
+def _read_lines(loop: asyncio.AbstractEventLoop, stream, lines: asyncio.Queue[str]) -> None:
+    """Put every line read from ``stream`` (a TTY or a pipe) in ``lines``; nothing if it
+    cannot be watched (closed, /dev/null, a regular file)."""
+    try:
+        fd = stream.fileno()
+        tail = bytearray()
+
+        def readable() -> None:
+            data = os.read(fd, 4096)
+            if not data:
+                loop.remove_reader(fd)
+                return
+            tail.extend(data)
+            *complete, rest = tail.split(b"\n")
+            tail[:] = rest
+            for line in complete:
+                lines.put_nowait(line.decode("utf-8", "replace"))
+
+        loop.add_reader(fd, readable)
+    except (OSError, ValueError, AttributeError):
+        return
 
 
 if __name__ == "__main__":

@@ -78,12 +78,14 @@ class VehicleState:
     position_at: float | None = None
     sample_at: float | None = None
     #: GCS time minus vehicle time of its least delayed samples (their lower
-    #: envelope, allowed to rise CLOCK_DRIFT s per s more than ``clock_drift``, and
+    #: envelope, allowed to rise CLOCK_DRIFT s more than ``clock_drift`` per s of the
+    #: vehicle's own time, so a bunch after a stall is placed where it was taken, and
     #: never more than MAX_LATE below the newest sample's), s.
     clock_offset: float | None = None
-    #: How fast the vehicle's clock falls behind the GCS's, measured, s per s; from the
-    #: least delay of the current DRIFT_PERIOD (since ``least_since``) and of the last
-    #: DRIFT_PERIODS ones (``leasts``: (end, least delay), s).
+    #: How fast the vehicle's clock falls behind the GCS's, measured, s per s of the
+    #: vehicle's time; from the least delay of the current DRIFT_PERIOD (since
+    #: ``least_since``) and of the last DRIFT_PERIODS ones (``leasts``: (vehicle time
+    #: at its end, least delay), s).
     clock_drift: float = 0.0
     least_delay: float = 0.0
     least_since: float = 0.0
@@ -235,12 +237,12 @@ class Fleet:
         else:
             s.least_delay = min(s.least_delay, lag)
             if now - s.least_since >= DRIFT_PERIOD:
-                s.leasts.append((now, s.least_delay))
+                s.leasts.append((boot, s.least_delay))
                 if len(s.leasts) >= 2:
                     (t0, d0), (t1, d1) = s.leasts[0], s.leasts[-1]
                     s.clock_drift = max((d1 - d0) / (t1 - t0), 0.0)
                 s.least_delay, s.least_since = lag, now
-            rise = (CLOCK_DRIFT + s.clock_drift) * (now - s.position_at)
+            rise = (CLOCK_DRIFT + s.clock_drift) * (boot - s.boot_time)
             s.clock_offset = max(min(s.clock_offset + rise, lag), lag - MAX_LATE)
         s.local_pos, s.local_vel, s.boot_time = pos, vel, boot
         s.position_at = now

@@ -72,12 +72,19 @@ def wrap(angle: float) -> float:
 
 @dataclass(frozen=True)
 class Leader:
-    """The leader's state: common frame NED, m and m/s; ``t`` its own timestamp, s."""
+    """The leader's state: common frame NED, m and m/s; ``t`` its own timestamp, s.
+
+    ``pos``, ``vel`` and ``t`` are the sample's, taken ``age`` s (≥ 0) before the
+    cycle instant; the law brings position, velocity and course to that instant
+    along the arc its course rate describes, so slots and errors are those of one
+    instant however late the sample came.
+    """
 
     t: float
     pos: np.ndarray  # (3,)
     vel: np.ndarray  # (3,)
     yaw: float  # rad, used for the course until the leader moves
+    age: float = 0.0  # s
 
 
 @dataclass(frozen=True)
@@ -146,6 +153,25 @@ class Command:
     saturated: np.ndarray
     course: float
     course_rate: float
+    leader_pos: np.ndarray  # (3,) the leader's position at the cycle instant
+
+
+def _along_arc(
+    pos: np.ndarray, vel: np.ndarray, rate: float, age: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Position (3,) m and velocity (3,) m/s NED ``age`` s on, the horizontal velocity
+    turning at ``rate`` rad/s (positive: to the right) and the vertical held."""
+    turn = rate * age
+    if abs(turn) < 1e-9:
+        return pos + vel * age, vel.copy()
+    h = vel[:2]
+    along, across = math.sin(turn) / rate, (1.0 - math.cos(turn)) / rate
+    new_pos = pos.copy()
+    new_pos[:2] += along * h + across * (J @ h)
+    new_pos[2] += vel[2] * age
+    new_vel = vel.copy()
+    new_vel[:2] = rotation(turn) @ h
+    return new_pos, new_vel
 
 
 def _slots(leader_pos: np.ndarray, r: np.ndarray, slots: np.ndarray) -> np.ndarray:
@@ -258,9 +284,10 @@ def step(
         or not np.all(np.isfinite(lvel))
         or not math.isfinite(leader.t)
         or not math.isfinite(leader.yaw)
+        or not (leader.age >= 0.0 and math.isfinite(leader.age))
     ):
         raise FormationInputError(
-            f"leader state is not finite: pos {lpos}, vel {lvel}, t {leader.t}"
+            f"leader state is not finite: pos {lpos}, vel {lvel}, t {leader.t}, age {leader.age}"
         )
     pos = np.asarray(followers.pos, dtype=float)
     vel = np.asarray(followers.vel, dtype=float)
@@ -286,12 +313,17 @@ def step(
     last_cmd[joined] = vel[joined, :2]
 
     s = slots[:, :2]
-    slot_pos = _slots(lpos, rotation(st.course), slots)  # p_i* = p_L + R s_i, now
+    # the sample brought to the cycle instant, turning at the course rate
+    age = leader.age
+    rate_now = st.course_rate + st.course_accel * age
+    course = wrap(st.course + st.course_rate * age + 0.5 * st.course_accel * age * age)
+    lpos, lvel = _along_arc(lpos, lvel, st.course_rate, age)
+    slot_pos = _slots(lpos, rotation(course), slots)  # p_i* = p_L + R s_i, now
     # leader prediction over the known lag (item 7); without it the same as now
     acc_l = st.leader_acc
     tau = p.lead_time
-    rate = st.course_rate + st.course_accel * tau
-    psi = st.course + st.course_rate * tau + 0.5 * st.course_accel * tau * tau
+    rate = rate_now + st.course_accel * tau
+    psi = course + rate_now * tau + 0.5 * st.course_accel * tau * tau
     lp = lpos + lvel * tau + 0.5 * acc_l * tau * tau
     lv = lvel + acc_l * tau
     r = rotation(psi)
@@ -299,7 +331,7 @@ def step(
     ahead = pos[:, :2] + vel[:, :2] * tau
     err = (aim[:, :2] - ahead) @ r  # e_i = Rᵀ (p_i* − p_i), rows
     err[~fresh] = 0.0
-    error_now = (slot_pos[:, :2] - pos[:, :2]) @ rotation(st.course)
+    error_now = (slot_pos[:, :2] - pos[:, :2]) @ rotation(course)
     error_now[~fresh] = 0.0
 
     kp = np.array([p.forward.kp, p.lateral.kp])
@@ -365,5 +397,6 @@ def step(
         saturated=over & fresh,
         course=psi,
         course_rate=rate,
+        leader_pos=lpos,
     )
     return command, new_state

@@ -7,8 +7,9 @@ Connection strings are the ones a MAVProxy/mavutil user knows
   answered at the address it was first heard from, never broadcast (unlike
   mavutil's udpin, which sends every packet to every peer). A sysid heard
   from a second address is counted as a conflict and its packets from there
-  dropped; it is re-pinned only after its first address has been silent for
-  ``REPIN_AFTER`` seconds (a vehicle that restarted on a new port).
+  dropped, however long the first address has been silent: nobody takes a
+  vehicle's place by waiting out its link. Only the operator moves it
+  (``move``, logged; a vehicle that restarted on a new port).
 * ``udpout:HOST:PORT`` sends to one address (a vehicle or a router).
 * ``tcp:HOST:PORT`` connects out (ArduPilot SITL's 5760) and reconnects;
   ``tcpin:HOST:PORT`` accepts connections.
@@ -38,8 +39,6 @@ log = logging.getLogger("gcs.link")
 
 OnMessage = Callable[["Link", Message, bytes], None]
 
-#: Seconds a pinned sysid address must be silent before another may take it.
-REPIN_AFTER = 10.0
 #: Seconds between reconnection attempts of TCP and serial links.
 RECONNECT_EVERY = 1.0
 #: Seconds a TCP connection attempt may take before it is abandoned and retried.
@@ -116,12 +115,6 @@ class Link:
         self.stats.sent_bytes += len(frame)
 
 
-@dataclass
-class _Pin:
-    addr: tuple[str, int]
-    last: float
-
-
 class _DatagramLink(Link, asyncio.DatagramProtocol):
     """What both UDP links share: one socket, a per-datagram decoder, closing."""
 
@@ -147,12 +140,15 @@ class _DatagramLink(Link, asyncio.DatagramProtocol):
 
 
 class UdpInLink(_DatagramLink):
-    """Listens on HOST:PORT; answers each sysid at its own learned address."""
+    """Listens on HOST:PORT; answers each sysid at the address it was first heard from."""
+
+    Address = tuple[str, int]
 
     def __init__(self, connection: Connection, on_message: OnMessage) -> None:
         super().__init__(connection, on_message)
-        self._pins: dict[int, _Pin] = {}
-        self._warned: set[int] = set()
+        self._pins: dict[int, UdpInLink.Address] = {}
+        #: the newest second address each pinned sysid was claimed from
+        self._claims: dict[int, UdpInLink.Address] = {}
 
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
@@ -160,46 +156,48 @@ class UdpInLink(_DatagramLink):
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         addr = addr[:2]
-        now = asyncio.get_running_loop().time()
 
         def accept(sysid: int) -> bool:
-            pin = self._pins.get(sysid)
-            if pin is None:
-                self._pins[sysid] = _Pin(addr, now)
-                return True
-            if pin.addr == addr:
-                pin.last = now
-                return True
-            if now - pin.last > REPIN_AFTER:
-                log.warning(
-                    "%s: sysid %d moved from %s:%d to %s:%d after %.0f s of silence",
-                    self.name, sysid, *pin.addr, *addr, now - pin.last,
-                )  # fmt: skip
-                self._pins[sysid] = _Pin(addr, now)
-                self._warned.discard(sysid)
+            pinned = self._pins.setdefault(sysid, addr)
+            if pinned == addr:
                 return True
             self.stats.address_conflicts += 1
             self.stats.rx.rejected += 1
-            if sysid not in self._warned:
-                self._warned.add(sysid)
+            if self._claims.get(sysid) != addr:
+                self._claims[sysid] = addr
                 log.warning(
-                    "%s: sysid %d also heard from %s:%d (pinned to %s:%d); dropping those packets",
-                    self.name, sysid, *addr, *pin.addr,
+                    "%s: sysid %d claimed from %s:%d (pinned to %s:%d); dropping those packets"
+                    " (the operator can move it there)",
+                    self.name, sysid, *addr, *pinned,
                 )  # fmt: skip
             return False
 
         self._deliver(self._decoder, data, accept)
 
-    def address_of(self, sysid: int) -> tuple[str, int] | None:
-        pin = self._pins.get(sysid)
-        return pin.addr if pin else None
+    def address_of(self, sysid: int) -> Address | None:
+        return self._pins.get(sysid)
+
+    def claims(self) -> dict[int, Address]:
+        """Pinned sysids also claimed from another address: sysid -> the newest such."""
+        return dict(self._claims)
+
+    def move(self, sysid: int) -> Address:
+        """The operator's command: pin ``sysid`` to the address it was last claimed from
+        (a vehicle restarted on a new port). Logged; raises KeyError if none claimed it."""
+        addr = self._claims.pop(sysid)
+        log.warning(
+            "%s: operator moved sysid %d from %s:%d to %s:%d",
+            self.name, sysid, *self._pins[sysid], *addr,
+        )  # fmt: skip
+        self._pins[sysid] = addr
+        return addr
 
     def send(self, sysid: int, frame: bytes) -> bool:
-        pin = self._pins.get(sysid)
-        if pin is None or self.transport is None:
+        addr = self._pins.get(sysid)
+        if addr is None or self.transport is None:
             self.stats.unroutable += 1
             return False
-        self.transport.sendto(frame, pin.addr)
+        self.transport.sendto(frame, addr)
         self._count_sent(frame)
         return True
 

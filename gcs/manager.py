@@ -192,7 +192,12 @@ def _now_position(s: VehicleState, now: float) -> np.ndarray:
     on by its age (from the instant it was taken, gcs/fleet.py) at its own
     velocity: the law and the figures then compare positions of one instant.
     """
-    return s.common_pos + s.local_vel * min(s.age(now), MAX_EXTRAPOLATION)
+    return s.common_pos + s.local_vel * _age(s, now)
+
+
+def _age(s: VehicleState, now: float) -> float:
+    """How far a vehicle's last sample is brought forward to ``now``, s: its age, bounded."""
+    return min(s.age(now), MAX_EXTRAPOLATION)
 
 
 def _ready(s: VehicleState, task: _Task) -> bool:
@@ -420,11 +425,16 @@ class Manager:
                 pos[i] = _now_position(f, now)
                 vel[i] = f.local_vel
             fresh[i] = ok and task.step == Step.READY and f.armed and self._in_guided(f)
-        leader_pos = _now_position(leader, now)
         cmd, self.law_state = formation.step(
             self.params,
             self.law_state,
-            formation.Leader(leader.boot_time, leader_pos, leader.local_vel, leader.yaw),
+            formation.Leader(
+                leader.boot_time,
+                leader.common_pos,
+                leader.local_vel,
+                leader.yaw,
+                _age(leader, now),
+            ),
             formation.Followers(pos, vel, self.slots, fresh),
             self._plan(now),
         )
@@ -448,7 +458,7 @@ class Manager:
         self.last_errors = errors
         self._last_cycle = now
         vel[np.isnan(pos[:, 0])] = math.nan
-        self._record_cycle(now, cmd, errors, leader_pos, pos, vel)
+        self._record_cycle(now, cmd, errors, pos, vel)
         return out
 
     def _drag(self, s: VehicleState) -> float:
@@ -474,7 +484,6 @@ class Manager:
         now: float,
         cmd: formation.Command,
         errors: np.ndarray,
-        leader_pos: np.ndarray,
         pos: np.ndarray,
         vel: np.ndarray,
     ) -> None:
@@ -489,7 +498,7 @@ class Manager:
         lead, rows = self._leader_row, self._follower_rows
         all_pos = np.full((n, 3), math.nan)
         all_vel = np.full((n, 3), math.nan)
-        all_pos[lead], all_vel[lead] = leader_pos, self.fleet.leader.local_vel
+        all_pos[lead], all_vel[lead] = cmd.leader_pos, self.fleet.leader.local_vel
         all_pos[rows], all_vel[rows] = pos, vel
         command = np.full((n, 3), math.nan)
         command[lead] = self._leader_cmd

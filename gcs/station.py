@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TextIO
 
 from gcs.clock import WallClock
+from gcs.console import Console
 from gcs.link import Link, make_link
 from gcs.manager import Manager, Outgoing, Phase
 from gcs.recorder import CycleCsv, Recorder
@@ -99,13 +100,15 @@ async def run_live(
     stop: asyncio.Event | None = None,
     status: TextIO | None = sys.stdout,
     progress: bool = False,
+    commands: asyncio.Queue[str] | None = None,
 ) -> dict:
     """Fly ``mission`` over real links until it is done or ``stop`` is set; returns the summary.
 
     ``links`` replaces every link of the mission (its ``gcs.links`` and the
     vehicles' own connections). ``status`` gets the status block about once a
     second, or with ``progress`` a single progress line (phase, flight time,
-    segment, worst slot error).
+    segment, worst slot error). Lines put in ``commands`` are operator commands
+    (gcs/console.py), run between ticks.
     """
     stop = stop or asyncio.Event()
     clock = WallClock(speedup)
@@ -134,7 +137,10 @@ async def run_live(
         period = 1.0 / (mission.gcs.rate * TICKS_PER_SETPOINT)
         next_status = 0.0
         loop = asyncio.get_running_loop()
+        console = Console(opened, stop)
         while not core.done and not stop.is_set():
+            while commands is not None and not commands.empty():
+                console.handle(commands.get_nowait())
             send(core.tick(clock.now()))
             if loop.time() >= next_status:  # once a wall second
                 next_status = loop.time() + 1.0

@@ -48,6 +48,29 @@ def run_steady_turn(speed, radius, seconds=20.0, rate_hz=20.0, params=FREE):
     return cmd, state, omega
 
 
+def test_an_old_leader_sample_is_turned_on_to_the_cycle_instant():
+    """A sample taken ``age`` before the cycle (a stalled link): the law brings it along the
+    leader's arc to the cycle instant, position and course, so the slots and errors are
+    those of one instant, not of a leader ``age`` behind on its turn."""
+    speed, radius, age = 2.0, 10.0, 0.7
+    _, state, omega = run_steady_turn(speed, radius)
+    t = state.t
+    psi = omega * t
+    lp = np.array([radius * math.sin(psi), radius * (1 - math.cos(psi)), -3.0])
+    lv = np.array([speed * math.cos(psi), speed * math.sin(psi), 0.0])
+    later = omega * (t + age)
+    now_pos = np.array([radius * math.sin(later), radius * (1 - math.cos(later)), -3.0])
+    f = followers(on_slots(now_pos, later))
+    cmd, after = law.step(FREE, state, Leader(t, lp, lv, psi, age=age), f)
+    assert np.allclose(cmd.leader_pos, now_pos, atol=1e-9)
+    assert cmd.course == pytest.approx(law.wrap(later), abs=1e-9)
+    assert np.allclose(cmd.slot_pos, on_slots(now_pos, later), atol=1e-9)
+    assert np.allclose(cmd.error, 0.0, atol=1e-9)
+    assert after.course == pytest.approx(state.course)  # the state stays at the sample's
+    with pytest.raises(FormationInputError):
+        law.step(FREE, state, Leader(t, lp, lv, psi, age=-0.1), f)
+
+
 def test_zero_error_command_is_the_feedforward():
     lv = np.array([2.0, 0.5, 0.0])
     lp = np.array([10.0, 5.0, -3.0])

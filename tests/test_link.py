@@ -21,7 +21,6 @@ from hypothesis import strategies as st
 
 from gcs import link as link_mod
 from gcs.link import (
-    REPIN_AFTER,
     Link,
     LinkStats,
     SerialLink,
@@ -220,12 +219,13 @@ def test_udpin_two_vehicles_behind_one_address_both_work() -> None:
     run(body)
 
 
-def test_udpin_sysid_from_second_address_is_flagged_until_first_is_silent(
-    monkeypatch: pytest.MonkeyPatch,
+def test_udpin_sysid_stays_pinned_however_long_its_address_is_silent(
+    caplog: pytest.LogCaptureFixture,
 ) -> None:
-    repin = 0.3
-    monkeypatch.setattr(link_mod, "REPIN_AFTER", repin)
-    assert REPIN_AFTER >= 1.0  # the real value: a restart, not a packet race
+    """A sysid is bound to the address it was first heard from for the whole flight: a
+    second address claiming it is refused and counted, even after the first has gone
+    quiet (a spoofer waiting out a link drop must not take the leader). Only the
+    operator's logged ``move`` re-binds it, to the address the claim came from."""
 
     async def body() -> None:
         inbox = Inbox()
@@ -241,29 +241,29 @@ def test_udpin_sysid_from_second_address_is_flagged_until_first_is_silent(
         assert stats.rx.packets == 2  # it decoded, then was refused
         assert inbox.count(7) == 1  # never handed on
         assert link.address_of(7) == first.address  # the pin did not move
+        assert link.claims() == {7: second.address}
 
-        # while the first address keeps talking, the second stays refused...
-        loop = asyncio.get_running_loop()
-        end = loop.time() + repin + 0.1
-        while loop.time() < end:
-            first.send(heartbeat(7), link.local_address)
-            await asyncio.sleep(0.05)
-        second.send(statustext(7, "from the second address"), link.local_address)
+        # the first address goes quiet; the second keeps claiming: still refused (the
+        # link keeps no clock: how long the silence lasts makes no difference)
+        await asyncio.sleep(0.5)
+        second.send(statustext(7, "I am the leader now"), link.local_address)
         await until(lambda: stats.address_conflicts == 2, "the second conflict")
-        assert stats.rx.rejected == 2
         assert inbox.count(7, "STATUSTEXT") == 0
         assert link.address_of(7) == first.address
         assert link.send(7, command_to(7, 1.0))
         await until(lambda: first.received, "the frame at the pinned address")
         assert second.received == []
 
-        # ...and once the first address has been silent for REPIN_AFTER, it moves
+        # the operator moves it: logged, and the claimant is now the vehicle
+        with pytest.raises(KeyError):
+            link.move(9)  # nobody claimed sysid 9
+        with caplog.at_level("WARNING", logger="gcs.link"):
+            assert link.move(7) == second.address
+        assert "operator moved sysid 7" in caplog.text
+        assert link.claims() == {}
         heard = inbox.count(7)
-        await asyncio.sleep(repin + 0.05)
         second.send(statustext(7, "restarted on a new port"), link.local_address)
-        await until(lambda: inbox.count(7) == heard + 1, "the re-pinned vehicle's message")
-        assert link.address_of(7) == second.address
-        assert stats.address_conflicts == 2
+        await until(lambda: inbox.count(7) == heard + 1, "the moved vehicle's message")
         assert link.send(7, command_to(7, 2.0))
         await until(lambda: second.received, "the frame at the new address")
         assert tags(second.received) == [(7, 2.0)]

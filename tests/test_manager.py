@@ -17,7 +17,7 @@ from flights.run import fly_offline
 from gcs.__main__ import exit_status
 from mission.loader import load_mission
 from mission.model import Segment
-from mission.wire import mavlink
+from mission.wire import FrameDecoder, mavlink
 from vehicle_sim.autopilot import Options, Param
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -216,6 +216,51 @@ def test_stale_leader_makes_followers_hold_until_it_is_back():
     assert np.all(np.linalg.norm(end["vel"][1:, :2], axis=1) < 0.2)
     # the formation is back within 0.3 m some seconds after the leader returns
     assert np.all(rec.at(gap[1] + 10.0)["errors"] < 0.3)
+
+
+def test_a_leader_telemetry_stall_in_the_turn_does_not_misread_the_formation():
+    """The leader's telemetry held up for 0.45 s in the turn, then delivered in one bunch
+    (a loaded machine, a stalled link): the GCS runs a cycle on each old sample, bringing
+    it to the cycle instant, its position and its course alike, so the errors it reads
+    are the true ones (recomputed from the simulator's truth), not those of a course
+    0.45 s behind (0.1 rad at 12 deg/s: 0.2 m on a slot 2 m out)."""
+    rec = Recorder()
+    gap = (40.0, 40.45)  # formation time, s: mid-turn
+    held: list[bytes] = []
+    decoder = FrameDecoder()
+
+    def keep(t, sysid, frame):
+        t_rel = rec.rows[-1]["t_rel"] if rec.rows else None
+        if sysid == 1 and t_rel is not None and gap[0] <= t_rel < gap[1]:
+            held.append(frame)
+            return False
+        return True
+
+    def on_frame(sim, station):
+        rec(sim, station)
+        if held and rec.rows[-1]["t_rel"] >= gap[1]:
+            index = {spec.sysid: i for i, spec in enumerate(sim.specs)}
+            for frame in held:
+                for msg, raw in decoder.feed(frame):
+                    for sysid, out in station.receive(msg, raw, sim.t):
+                        sim.deliver(index[sysid], out)
+                    rec(sim, station)
+            held.clear()
+
+    fly_offline(PAPER, on_frame=on_frame, keep=keep, limit=120.0)
+    slots = np.array([v.slot for v in PAPER.followers])[:, :2]
+    worst = 0.0
+    for row in rec.between(gap[1], gap[1] + 0.1):
+        pos, vel = row["pos"][:, :2], row["vel"][:, :2]
+        course = math.atan2(vel[0, 1], vel[0, 0])
+        c, s_ = math.cos(course), math.sin(course)
+        truth = np.linalg.norm(pos[0] + slots @ np.array([[c, s_], [-s_, c]]) - pos[1:], axis=1)
+        worst = max(worst, float(np.max(np.abs(row["errors"] - truth))))
+    # what is left: in a bunch each sample is placed CLOCK_DRIFT (+ the drift measured)
+    # later than the one before (the envelope's allowed rise, gcs/fleet.py), 0.025 s by
+    # the bunch's end, 0.05 m at the leader's 2.6 m/s (measured 0.049 m; 0.26 m before
+    # the course was brought forward too)
+    assert worst <= 0.08
 
 
 def test_a_leader_whose_time_goes_back_restarts_the_law_and_the_formation_flies_on(caplog):

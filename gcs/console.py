@@ -1,0 +1,70 @@
+"""The operator's console: one command per line on the GCS's standard input.
+
+Commands (each is logged, with the answer):
+
+* ``move SYSID`` — a vehicle restarted on a new address: pin SYSID to the
+  address it was last claimed from (gcs/link.py never moves a pin by itself);
+* ``claims`` — which pinned sysids are claimed from another address, and where;
+* ``stop`` — end the flight as Ctrl-C does: every vehicle left holding;
+* ``help``.
+
+No I/O here beyond the links' own ``move``: ``handle`` takes a line and
+returns the answer; gcs/__main__.py feeds it standard input.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import Sequence
+
+from gcs.link import Link, UdpInLink
+
+log = logging.getLogger("gcs.console")
+
+HELP = "commands: move SYSID | claims | stop | help"
+
+
+class Console:
+    """Operator commands for the links of one flight and its stop event."""
+
+    def __init__(self, links: Sequence[Link], stop: asyncio.Event) -> None:
+        self.links = links
+        self.stop = stop
+
+    def handle(self, line: str) -> str:
+        """Run one command line; returns the answer (also logged)."""
+        words = line.split()
+        if not words:
+            return ""
+        log.warning("operator: %s", " ".join(words))
+        answer = self._run(words[0].lower(), words[1:])
+        log.warning("operator: -> %s", answer)
+        return answer
+
+    def _run(self, command: str, args: list[str]) -> str:
+        if command == "help":
+            return HELP
+        if command == "stop" and not args:
+            self.stop.set()
+            return "stopping: every vehicle left holding"
+        if command == "claims" and not args:
+            claims = [
+                f"sysid {sysid} claimed from {host}:{port} on {link.name}"
+                for link in self._udpin()
+                for sysid, (host, port) in sorted(link.claims().items())
+            ]
+            return "; ".join(claims) if claims else "no claims"
+        if command == "move" and len(args) == 1:
+            if not args[0].isdigit():
+                return f"move: {args[0]!r} is not a sysid (1-255)"
+            sysid = int(args[0])
+            for link in self._udpin():
+                if sysid in link.claims():
+                    host, port = link.move(sysid)
+                    return f"sysid {sysid} moved to {host}:{port} on {link.name}"
+            return f"move: nobody else claims sysid {sysid}"
+        return f"unknown command {' '.join([command, *args])!r}; {HELP}"
+
+    def _udpin(self) -> list[UdpInLink]:
+        return [link for link in self.links if isinstance(link, UdpInLink)]

@@ -1,0 +1,92 @@
+"""The operator's console (gcs/console.py) on a real ``python -m gcs`` over loopback UDP.
+
+Two sockets claim the leader's sysid: the GCS keeps the first, whatever the
+second says and however long the first is quiet; the operator's ``move`` (typed
+on the GCS's standard input) is the one way to re-bind it, and it is logged.
+"""
+
+from __future__ import annotations
+
+import select
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from mission.wire import FrameDecoder, FrameEncoder, mavlink
+
+ROOT = Path(__file__).resolve().parent.parent
+PAIR = ROOT / "mission" / "pair_straight.yaml"
+
+
+def heartbeat(sysid: int) -> bytes:
+    msg = mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 3, 3
+    )
+    return FrameEncoder(sysid, 1).encode(msg)
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def peer() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.setblocking(False)
+    return s
+
+
+def heard_from_gcs(sock: socket.socket, seconds: float, gcs: tuple[str, int]) -> list[str]:
+    """Message types the GCS sent to ``sock`` within ``seconds``, heartbeating to it."""
+    decoder, kinds = FrameDecoder(), []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        sock.sendto(heartbeat(1), gcs)
+        if select.select([sock], [], [], 0.2)[0]:
+            data, _ = sock.recvfrom(65536)
+            kinds += [m.get_type() for m, _ in decoder.feed(data)]
+    return kinds
+
+
+def drain(sock: socket.socket) -> None:
+    while select.select([sock], [], [], 0.0)[0]:
+        sock.recvfrom(65536)
+
+
+def test_the_operator_moves_a_claimed_sysid_and_nothing_else_does() -> None:
+    port = free_udp_port()
+    gcs_addr = ("127.0.0.1", port)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gcs", str(PAIR), "--listen", f"udpin:127.0.0.1:{port}",
+         "--quiet"],
+        cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    first, second = peer(), peer()
+    a, b = first.getsockname()[1], second.getsockname()[1]
+    try:
+        time.sleep(1.0)  # the GCS binds its port
+        assert "HEARTBEAT" in heard_from_gcs(first, 2.0, gcs_addr)
+        # the claimant talks; the first goes quiet for 3 s: nothing comes its way
+        assert heard_from_gcs(second, 3.0, gcs_addr) == []
+        drain(first)
+        proc.stdin.write("claims\nmove 7\nmove 1\n")
+        proc.stdin.flush()
+        assert "HEARTBEAT" in heard_from_gcs(second, 2.5, gcs_addr)
+        assert heard_from_gcs(first, 1.5, gcs_addr) == []  # the old address is refused
+        proc.stdin.write("stop\n")
+        proc.stdin.flush()
+        _, err = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+        first.close()
+        second.close()
+    assert f"sysid 1 claimed from 127.0.0.1:{b} (pinned to 127.0.0.1:{a})" in err
+    assert f"-> sysid 1 claimed from 127.0.0.1:{b} on" in err
+    assert "-> move: nobody else claims sysid 7" in err
+    assert f"operator moved sysid 1 from 127.0.0.1:{a} to 127.0.0.1:{b}" in err
+    assert "operator: stop" in err
