@@ -189,10 +189,11 @@ def _now_position(s: VehicleState, now: float) -> np.ndarray:
     """A vehicle's common-frame position brought forward to ``now`` from its last sample.
 
     Samples of different vehicles are taken at different times, so each is moved
-    on by its age (from the instant it was taken, gcs/fleet.py) at its own
-    velocity: the law and the figures then compare positions of one instant.
+    on by its age (from the instant it was taken, gcs/fleet.py) at the rate its
+    position moves (``ground_vel``): the law and the figures then compare positions
+    of one instant.
     """
-    return s.common_pos + s.local_vel * _age(s, now)
+    return s.common_pos + s.ground_vel * _age(s, now)
 
 
 def _age(s: VehicleState, now: float) -> float:
@@ -214,9 +215,11 @@ def _result_name(result: int) -> str:
 class Cycle:
     """One control cycle for the record: common frame NED, SI; rows in mission order.
 
-    ``pos`` and ``vel`` are brought to ``now`` (GCS time); ``command`` is the
-    velocity commanded (a scripted leader's from its profile, NaN for an
-    external one); ``slot`` and ``error`` are NaN for the leader.
+    ``pos`` is brought to ``now`` (GCS time) and ``vel`` is the rate each position
+    moves at (``ground_vel``); ``command`` is the velocity setpoint sent (a
+    scripted leader's from its profile, NaN for an external one; a follower's in
+    the terms of the velocity it reports); ``slot`` and ``error`` are NaN for the
+    leader.
     """
 
     t: float  # s since the formation phase started
@@ -275,6 +278,7 @@ class Manager:
         self._next_setpoint = 0.0
         self._last_cycle = -math.inf
         self._leader_stale = False
+        self._coasting = False  # flying the followers on a stale leader's script
         self._leader_cmd = np.full(3, math.nan)  # last velocity sent to a scripted leader
         self._leader_start: np.ndarray | None = None  # its local position at formation start
         self._follower_out: dict[int, Message] = {}
@@ -362,14 +366,18 @@ class Manager:
             and leader.position_updates > before
             and self._leader_in_hand(now)
         ):
-            try:
-                return self._control_cycle(now)
-            except Exception:  # a cycle that fails must leave no follower on its last command
-                self.cycle_errors += 1
-                if self.cycle_errors == 1:
-                    log.exception("formation cycle failed: followers hold")
-                return self._hold_followers(now)
+            return self._cycle(now)
         return []
+
+    def _cycle(self, now: float, coast: formation.Leader | None = None) -> list[Outgoing]:
+        """A control cycle (on the leader's newest sample, or ``coast``: its scripted state)."""
+        try:
+            return self._control_cycle(now, coast)
+        except Exception:  # a cycle that fails must leave no follower on its last command
+            self.cycle_errors += 1
+            if self.cycle_errors == 1:
+                log.exception("formation cycle failed: followers hold")
+            return self._hold_followers(now)
 
     def _out_of_hand(self, s: VehicleState, now: float) -> str | None:
         """Why a vehicle is out of the GCS's hands — "stale", "disarmed" or "out of its
@@ -398,14 +406,15 @@ class Manager:
         return out
 
     # ---- the formation cycle ----------------------------------------------------------
-    def _control_cycle(self, now: float) -> list[Outgoing]:
-        """The law on the leader's newest sample, every position brought to ``now``."""
+    def _control_cycle(self, now: float, coast: formation.Leader | None) -> list[Outgoing]:
+        """The law on the leader's newest sample (or on ``coast``, the state its script
+        gives it), every position brought to ``now``."""
         leader = self.fleet.leader
-        if self._leader_stale:
+        if self._leader_stale and coast is None:
             log.info("leader is back: formation law restarts")
-            self._leader_stale = False
+            self._leader_stale = self._coasting = False
             self.law_state = formation.LawState()
-        if self.law_state.started and leader.boot_time < self.law_state.t:
+        if coast is None and self.law_state.started and leader.boot_time < self.law_state.t:
             log.warning(
                 "leader's time went back (%.3f s -> %.3f s; a reboot?): formation law restarts",
                 self.law_state.t, leader.boot_time,
@@ -423,18 +432,20 @@ class Manager:
                 log.info("%s (%d) %s", f.name, f.sysid, "is stale" if task.stale else "rejoined")
             if f.common_pos is not None:
                 pos[i] = _now_position(f, now)
-                vel[i] = f.local_vel
+                vel[i] = f.ground_vel
             fresh[i] = ok and task.step == Step.READY and f.armed and self._in_guided(f)
+        if coast is None:
+            coast = formation.Leader(
+                leader.boot_time,
+                leader.common_pos,
+                leader.ground_vel,
+                leader.yaw,
+                _age(leader, now),
+            )
         cmd, self.law_state = formation.step(
             self.params,
             self.law_state,
-            formation.Leader(
-                leader.boot_time,
-                leader.common_pos,
-                leader.local_vel,
-                leader.yaw,
-                _age(leader, now),
-            ),
+            coast,
             formation.Followers(pos, vel, self.slots, fresh),
             self._plan(now),
         )
@@ -445,11 +456,13 @@ class Manager:
         accel[held] = drag.feedforward(accel[held], cmd.vel[held], self._drags()[held])
         out: list[Outgoing] = []
         ms = self._ms(now)
+        sent = np.zeros((len(self.followers), 3))
         for i, f in enumerate(self.followers):
             if cmd.valid[i]:
                 acc = accel[i] if self.params.accel_feedforward else None
                 yaw = None if math.isnan(cmd.yaw[i]) else float(cmd.yaw[i])
-                msg = ap.velocity_setpoint(f.sysid, ms, cmd.vel[i], acc, yaw)
+                sent[i] = self._as_reported(f, cmd.vel[i])
+                msg = ap.velocity_setpoint(f.sysid, ms, sent[i], acc, yaw)
             else:
                 msg = ap.velocity_setpoint(f.sysid, ms, np.zeros(3))
             self._follower_out[f.sysid] = msg
@@ -458,7 +471,19 @@ class Manager:
         self.last_errors = errors
         self._last_cycle = now
         vel[np.isnan(pos[:, 0])] = math.nan
-        self._record_cycle(now, cmd, errors, pos, vel)
+        self._record_cycle(now, cmd, errors, pos, vel, sent)
+        return out
+
+    def _as_reported(self, s: VehicleState, vel: np.ndarray) -> np.ndarray:
+        """The law's velocity (the rate the vehicle's position should move at, NED m/s)
+        in the terms of the velocity it reports and its controller holds: less its
+        horizontal ``rate_bias``, no faster than ``max_speed`` (the vertical channel
+        holds an altitude, whose error corrects itself)."""
+        out = vel.copy()
+        out[:2] -= s.rate_bias[:2]
+        speed = math.hypot(out[0], out[1])
+        if speed > self.params.max_speed:
+            out[:2] *= self.params.max_speed / speed
         return out
 
     def _drag(self, s: VehicleState) -> float:
@@ -486,8 +511,10 @@ class Manager:
         errors: np.ndarray,
         pos: np.ndarray,
         vel: np.ndarray,
+        sent: np.ndarray,
     ) -> None:
-        """Keep the cycle (``self.cycle``) and feed the figures; rows in mission order."""
+        """Keep the cycle (``self.cycle``) and feed the figures; rows in mission order.
+        ``sent`` are the followers' velocity setpoints as sent."""
         t_rel = self._t_rel(now)
         if self.profile is not None:
             c = self.profile.at(t_rel)
@@ -498,11 +525,11 @@ class Manager:
         lead, rows = self._leader_row, self._follower_rows
         all_pos = np.full((n, 3), math.nan)
         all_vel = np.full((n, 3), math.nan)
-        all_pos[lead], all_vel[lead] = cmd.leader_pos, self.fleet.leader.local_vel
+        all_pos[lead], all_vel[lead] = cmd.leader_pos, self.fleet.leader.ground_vel
         all_pos[rows], all_vel[rows] = pos, vel
         command = np.full((n, 3), math.nan)
         command[lead] = self._leader_cmd
-        command[rows] = np.where(cmd.valid[:, None], cmd.vel, 0.0)
+        command[rows] = sent
         slot = np.full((n, 3), math.nan)
         slot[rows] = cmd.slot_pos
         error = np.full(n, math.nan)
@@ -766,10 +793,18 @@ class Manager:
             out.append((leader.sysid, ap.trajectory_setpoint(leader.sysid, ms, pos, vel, acc)))
             self._leader_cmd = vel
         why = self._out_of_hand(leader, now)
-        if why is not None:
+        if why == "stale" and self._may_coast(leader, now):
             if not self._leader_stale:
+                log.warning(
+                    "leader is stale: followers fly on its script for up to %.1f s",
+                    self.gcs.leader_coast,
+                )
+                self._leader_stale = self._coasting = True
+            out += self._cycle(now, self._scripted_leader(leader, now))
+        elif why is not None:
+            if not self._leader_stale or self._coasting:
                 log.warning("leader is %s: followers hold", why)
-                self._leader_stale = True
+                self._leader_stale, self._coasting = True, False
             out += self._hold_followers(now)
         elif now - self._last_cycle > self.gcs.stale_timeout:
             # no cycle for a while (each failed, or none ran): never re-send an old command
@@ -778,6 +813,29 @@ class Manager:
             # leader telemetry slower than the setpoint rate: keep the followers' stream alive
             out += [(sysid, msg) for sysid, msg in self._follower_out.items()]
         return out
+
+    def _may_coast(self, leader: VehicleState, now: float) -> bool:
+        """Whether the followers may fly on a stale leader's script: this GCS flies it
+        along one, and its last sample is no more than ``gcs.leader_coast`` s past stale."""
+        return (
+            self.profile is not None
+            and self._leader_start is not None
+            and leader.sample_at is not None
+            and leader.common_pos is not None
+            and now - leader.sample_at <= self.gcs.stale_timeout + self.gcs.leader_coast
+        )
+
+    def _scripted_leader(self, leader: VehicleState, now: float) -> formation.Leader:
+        """A stale scripted leader's state at ``now``: its last sample moved on along the
+        script's path since, at the script's velocity; its time runs on from the sample."""
+        assert self.profile is not None and leader.sample_at is not None
+        pos = leader.common_pos.copy()
+        pos[:2] += self.profile.path(self._t_rel(now)) - self.profile.path(
+            self._t_rel(leader.sample_at)
+        )
+        c = self.profile.at(self._t_rel(now))
+        vel = np.array([c.vel[0], c.vel[1], 0.0])
+        return formation.Leader(leader.boot_time + now - leader.sample_at, pos, vel, leader.yaw)
 
     def _watch_for_losses(self, now: float) -> None:
         """Name a vehicle lost once it has been out of the GCS's hands for LOST_AFTER s."""

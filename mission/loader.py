@@ -26,6 +26,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn, TypeVar
 
+import numpy as np
 import yaml
 
 from mission.connection import ConnectionStringError, parse_connection
@@ -47,7 +48,7 @@ from mission.model import (
     Vec3,
     Vehicle,
 )
-from mission.profile import LeaderProfile, ProfileError
+from mission.profile import LeaderProfile, ProfileError, slot_demands
 
 __all__ = [
     "LEADER_MODES",
@@ -86,8 +87,8 @@ _SEGMENT_KEYS = {
     "turn": ("type", "duration", "rate", "radius", "direction", "ramp", "label"),
 }
 _GCS_KEYS = (
-    "links", "sysid", "rate", "telemetry_rate", "stale_timeout", "connect_timeout",
-    "prepare_timeout", "setpoint_loss",
+    "links", "sysid", "rate", "telemetry_rate", "stale_timeout", "leader_coast",
+    "connect_timeout", "prepare_timeout", "setpoint_loss",
 )  # fmt: skip
 
 #: Leader speeds below this are "stopped" for the profile checks, m/s.
@@ -509,7 +510,9 @@ def parse_mission(data: object, path: str | os.PathLike[str] | None = None) -> M
     vehicles = _vehicles(
         top, None if errs.failed("formation.min_spacing") else formation.min_spacing
     )
-    leader = _leader(top, None if errs.failed("formation.max_speed") else formation.max_speed)
+    leader, profile = _leader(
+        top, None if errs.failed("formation.max_speed") else formation.max_speed
+    )
     gcs = _gcs(top)
 
     # Cross-checks between sections.
@@ -521,6 +524,10 @@ def parse_mission(data: object, path: str | os.PathLike[str] | None = None) -> M
                     f"sysid {v.sysid} of {v.name!r} is the ground station's own (gcs.sysid); "
                     "give the vehicle or the GCS another one",
                 )
+    if profile is not None and not (
+        errs.failed("leader") or errs.failed("vehicles") or errs.failed("formation")
+    ):
+        _check_feasible(errs, profile, vehicles, formation)
     if leader.mode == "external" and duration is None and not top.has("duration"):
         errs.add(
             "duration",
@@ -792,17 +799,19 @@ def _vec3(v: tuple[float, ...] | None) -> Vec3 | None:
     return None if v is None else (v[0], v[1], v[2])
 
 
-def _leader(top: _Map, max_speed: float | None) -> Leader:
+def _leader(top: _Map, max_speed: float | None) -> tuple[Leader, LeaderProfile | None]:
+    """The leader section, and its profile when it is scripted and flyable."""
     errs = top.errs
     m = top.sub("leader", _LEADER_KEYS)
     if m is None and top.has("leader"):
-        return Leader()  # not a mapping: reported
+        return Leader(), None  # not a mapping: reported
     if m is None:
         m = _Map(errs, {}, "leader", _LEADER_KEYS)
     mode = m.read("mode", _choice(LEADER_MODES), "scripted")
     heading_deg = m.read("heading", _num(unit="deg"), 0.0)
     items = m.items("segments", "segments (mappings with type and duration)")
     segments: list[Segment] = []
+    profile = None
     if mode == "external" and m.has("segments") and not errs.failed("leader.mode"):
         errs.add(
             "leader.segments",
@@ -821,8 +830,9 @@ def _leader(top: _Map, max_speed: float | None) -> Leader:
             if seg is not None:
                 segments.append(seg)
         if not errs.failed("leader"):
-            _check_profile(errs, math.radians(heading_deg), segments, max_speed)
-    return Leader(mode=mode, heading=math.radians(heading_deg), segments=tuple(segments))
+            profile = _check_profile(errs, math.radians(heading_deg), segments, max_speed)
+    leader = Leader(mode=mode, heading=math.radians(heading_deg), segments=tuple(segments))
+    return leader, profile
 
 
 def _segment(errs: _Errors, item: object, prefix: str) -> Segment | None:
@@ -905,8 +915,9 @@ def _segment(errs: _Errors, item: object, prefix: str) -> Segment | None:
 
 def _check_profile(
     errs: _Errors, heading: float, segments: Sequence[Segment], max_speed: float | None
-) -> None:
-    """Fly the profile on paper: radius turns need a moving leader; followers must keep up."""
+) -> LeaderProfile | None:
+    """Fly the profile on paper: radius turns need a moving leader; the leader must stay
+    within max_speed. Returns the profile, None if it cannot be flown."""
     try:
         profile = LeaderProfile(Leader(heading=heading, segments=tuple(segments)))
     except ProfileError as err:
@@ -915,9 +926,46 @@ def _check_profile(
             "a turn given by radius needs a moving leader, but the leader is stopped "
             "at the start of this segment; give rate (deg/s) or a velocity first",
         )
-        return
+        return None
     speed, index = profile.max_speed()
     _check_speed(errs, f"leader.segments[{index}]", speed, max_speed)
+    return profile
+
+
+def _check_feasible(
+    errs: _Errors,
+    profile: LeaderProfile,
+    vehicles: list[tuple[int, Vehicle]],
+    formation: Formation,
+) -> None:
+    """Walk the scripted profile with every follower's slot (mission.profile.slot_demands):
+    a follower that would need more than formation.max_speed or max_accel to keep its
+    slot is reported once, at the first instant, in the segment of that instant."""
+    followers = [(i, v) for i, v in vehicles if v.role == "follower" and v.slot is not None]
+    if not followers or not profile.pieces:
+        return
+    t, speed, accel = slot_demands(profile, np.array([v.slot for _, v in followers]))
+    starts = np.array([p.start for p in profile.pieces])
+    for q, (i, v) in enumerate(followers):
+        for doing, need, limit, key, unit in (
+            ("fly at", speed[:, q], formation.max_speed, "max_speed", "m/s"),
+            ("accelerate at", accel[:, q], formation.max_accel, "max_accel", "m/s²"),
+        ):
+            over = np.flatnonzero(need > limit + 1e-9)
+            if not over.size:
+                continue
+            k = int(over[0])
+            segment = int(np.searchsorted(starts, t[k], side="right")) - 1
+            worst = float(need.max())
+            errs.add(
+                f"leader.segments[{segment}]",
+                f"follower {v.name!r} (vehicles[{i}], slot {_fmt(v.slot[0])}, "
+                f"{_fmt(v.slot[1])}) would need to {doing} {need[k]:.2f} {unit} at "
+                f"t = {t[k]:.2f} s into the profile (up to {worst:.2f} {unit}), above "
+                f"formation.{key} {_fmt(limit)} {unit}: slow the leader, widen the turn "
+                "or bring the slot closer in",
+            )
+            break
 
 
 def _check_speed(errs: _Errors, key: str, speed: float, max_speed: float | None) -> bool:
@@ -976,6 +1024,7 @@ def _gcs(top: _Map) -> Gcs:
         rate=m.read("rate", _num(gt=0, le=100, unit="Hz"), d.rate),
         telemetry_rate=telemetry_rate,
         stale_timeout=stale_timeout,
+        leader_coast=m.read("leader_coast", _num(ge=0, unit="s"), d.leader_coast),
         connect_timeout=m.read("connect_timeout", _num(ge=0, unit="s"), d.connect_timeout),
         prepare_timeout=m.read("prepare_timeout", _num(ge=0, unit="s"), d.prepare_timeout),
         setpoint_loss=m.read("setpoint_loss", _choice(LOSS_ACTIONS), d.setpoint_loss),

@@ -188,6 +188,10 @@ class Gcs:
     telemetry_rate: float = 20.0
     #: A vehicle whose position has not updated for this long is stale, s.
     stale_timeout: float = 0.5
+    #: A scripted leader gone stale (its telemetry lost; the GCS still flies it along its
+    #: script): the followers fly on its scripted motion for up to this long after its
+    #: last sample, then hold, s (0: hold as soon as it is stale).
+    leader_coast: float = 3.0
     #: Give up waiting for mission vehicles after this long, s (0: wait forever).
     connect_timeout: float = 120.0
     #: Give up bringing the vehicles up (streams, arm, climb) after this long, s (0: never):

@@ -204,3 +204,49 @@ def _course_rate(c: LeaderCommand) -> float:
     """The course rate of a commanded motion, rad/s, positive right (0 below 0.1 m/s)."""
     v2 = float(c.vel @ c.vel)
     return float(c.vel[0] * c.acc[1] - c.vel[1] * c.acc[0]) / v2 if v2 > 0.01 else 0.0
+
+
+#: Time step of the feasibility walk (slot_demands), s.
+DEMAND_STEP = 0.05
+#: A course rate changing faster than this between two instants of the walk is a step
+#: (a turn entered at once), rad/s²: the law ramps a step at its max_accel.
+_RATE_STEP = 1.5
+
+
+def slot_demands(
+    profile: LeaderProfile, slots: np.ndarray, step: float = DEMAND_STEP
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What flying each slot of the formation on this profile asks of its follower.
+
+    ``slots`` (M, 2+) are (forward, right) m in the leader's course frame. The slot
+    moves at v_L + ψ̇ R J s and accelerates at a_L + ψ̈ R J s − ψ̇² R s (the law's
+    feedforward, gcs/formation.py). Returns the times (T,) s, on a ``step`` grid plus
+    every segment's last instant, and the horizontal speed (T, M) m/s and
+    acceleration (T, M) m/s² each slot needs then. A course rate stepped at once (a
+    turn with ramp 0) steps the slot's velocity: that step is not counted as
+    acceleration.
+    """
+    ends = [p.start + p.segment.duration - 1e-6 for p in profile.pieces]
+    t = np.unique(np.concatenate([np.arange(0.0, profile.duration, step), ends]))
+    cmds = [profile.at(x) for x in t]
+    vel = np.array([c.vel for c in cmds]).reshape(-1, 2)
+    acc = np.array([c.acc for c in cmds]).reshape(-1, 2)
+    rate = np.array([_course_rate(c) for c in cmds])
+    moving = np.hypot(vel[:, 0], vel[:, 1]) > _MOVING
+    heading = profile.pieces[0].course if profile.pieces else 0.0
+    course = np.where(moving, np.arctan2(vel[:, 1], vel[:, 0]), np.nan)
+    # stopped: the course of the last instant it moved (at first, the heading)
+    last = np.maximum.accumulate(np.where(moving, np.arange(len(t)), -1))
+    course = np.where(last >= 0, course[np.maximum(last, 0)], heading)
+    rate_acc = np.gradient(rate, t) if len(t) > 1 else np.zeros(len(t))
+    jumps = np.abs(np.diff(rate)) > _RATE_STEP * np.diff(t)
+    rate_acc[np.concatenate([jumps, [False]]) | np.concatenate([[False], jumps])] = 0.0
+    s = np.asarray(slots, dtype=float)[:, :2]
+    c, si = np.cos(course)[:, None], np.sin(course)[:, None]
+    # R s and R J s (J s = (-right, forward)), (T, M) per component
+    rs_n, rs_e = c * s[:, 0] - si * s[:, 1], si * s[:, 0] + c * s[:, 1]
+    rjs_n, rjs_e = -c * s[:, 1] - si * s[:, 0], -si * s[:, 1] + c * s[:, 0]
+    w, dw = rate[:, None], rate_acc[:, None]
+    speed = np.hypot(vel[:, :1] + w * rjs_n, vel[:, 1:] + w * rjs_e)
+    accel = np.hypot(acc[:, :1] + dw * rjs_n - w * w * rs_n, acc[:, 1:] + dw * rjs_e - w * w * rs_e)
+    return t, speed, accel

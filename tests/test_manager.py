@@ -194,6 +194,7 @@ def test_arming_is_retried_until_the_position_estimate_is_ready():
 
 
 def test_stale_leader_makes_followers_hold_until_it_is_back():
+    """With gcs.leader_coast 0 the followers hold as soon as the leader is stale."""
     rec = Recorder()
     gap = (10.0, 13.0)  # formation time, s
 
@@ -205,7 +206,8 @@ def test_stale_leader_makes_followers_hold_until_it_is_back():
             and gap[0] <= rec.rows[-1]["t_rel"] < gap[1]
         )
 
-    result = fly_offline(short(seconds=30.0), on_frame=rec, keep=keep)
+    mission = short(seconds=30.0, gcs=replace(PAPER.gcs, leader_coast=0.0))
+    result = fly_offline(mission, on_frame=rec, keep=keep)
     assert result.summary["phase"] == "done"
     # from 0.5 s after the leader went quiet, every follower is told zero velocity
     for row in rec.between(gap[0] + 0.6, gap[1]):
@@ -261,6 +263,52 @@ def test_a_leader_telemetry_stall_in_the_turn_does_not_misread_the_formation():
     # the bunch's end, 0.05 m at the leader's 2.6 m/s (measured 0.049 m; 0.26 m before
     # the course was brought forward too)
     assert worst <= 0.08
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_vehicles_whose_velocity_disagrees_with_their_position_still_fly_the_paper(flavour):
+    """Every vehicle's estimator reports a velocity 0.4 m/s west of the rate its position
+    moves at, and its velocity loop holds that estimate (PX4 SIH's EKF does this by up to
+    0.7 m/s). The GCS measures the difference per vehicle and commands and extrapolates in
+    position terms: the paper's figures hold (without it the formation never forms: 0.32 m
+    RMS on every leg, the leader's course read 15 degrees off)."""
+    bias = (0.0, 0.4, 0.0)
+    result = fly_offline(PAPER, flavour=flavour, options=Options(velocity_bias=bias))
+    for s in result.station.manager.fleet.vehicles.values():
+        np.testing.assert_allclose(s.rate_bias, bias, atol=0.05)
+    assert_paper_figures(result.summary["formation"])
+
+
+def test_a_scripted_leader_out_of_contact_is_flown_on_its_script_then_held(caplog):
+    """The leader's telemetry lost for 5 s (the GCS still flies it along its script): for
+    gcs.leader_coast (2 s here) past stale the followers fly on where the script puts
+    it, keeping the formation; then they hold; once it is back the formation re-forms."""
+    rec = Recorder()
+    gap = (10.0, 15.0)
+
+    def keep(t, sysid, frame):
+        t_rel = rec.rows[-1]["t_rel"] if rec.rows else None
+        return not (sysid == 1 and t_rel is not None and gap[0] <= t_rel < gap[1])
+
+    mission = short(seconds=30.0, gcs=replace(PAPER.gcs, leader_coast=2.0))
+    with caplog.at_level("INFO", logger="gcs.manager"):
+        fly_offline(mission, on_frame=rec, keep=keep)
+    assert "leader is stale: followers fly on its script for up to 2.0 s" in caplog.text
+    assert "leader is stale: followers hold" in caplog.text
+    coasting = rec.between(gap[0] + 0.6, gap[0] + 2.4)
+    for row in coasting:
+        for sp in row["setpoint_vel"][1:]:
+            assert sp is not None and np.hypot(sp[0], sp[1]) > 1.0  # flying on, not held
+        assert np.all(row["errors"] < 0.3)
+    # the errors the GCS read on the script are the true ones: the leader flew it
+    slots = np.array([v.slot for v in mission.followers])[:, :2]
+    for row in coasting:
+        truth = np.linalg.norm(row["pos"][0, :2] + slots - row["pos"][1:, :2], axis=1)
+        assert np.all(np.abs(truth - row["errors"]) < 0.05)
+    for row in rec.between(gap[0] + 2.6, gap[1]):
+        for sp in row["setpoint_vel"][1:]:
+            assert sp is not None and np.allclose(sp, 0.0)
+    assert np.all(rec.at(gap[1] + 10.0)["errors"] < 0.3)
 
 
 def test_a_leader_whose_time_goes_back_restarts_the_law_and_the_formation_flies_on(caplog):

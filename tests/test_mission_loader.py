@@ -1074,3 +1074,50 @@ def test_random_text_only_raises_mission_error(tmp_path: Path, text: str) -> Non
     path.write_text(text, encoding="utf-8", errors="surrogatepass")
     with contextlib.suppress(MissionError):
         load_mission(path)
+
+
+def test_a_slot_the_follower_cannot_keep_up_with_is_refused_by_name_time_and_figure(
+    tmp_path: Path,
+) -> None:
+    """The issue's case: a 4.5 m/s leader turning 90 degrees at R = 8 m. The leader is
+    within max_speed 5 m/s, but the outer slot (2 m behind, 2 m left) must fly
+    4.5 x |(1 + 2/8, 2/8)| = 5.74 m/s."""
+    turn = {"type": "turn", "duration": 2.79, "radius": 8, "direction": "right"}
+    data = mutate(
+        **{
+            "vehicles.1.slot": [-2, -2, 0],
+            "vehicles.1.start": [-3, -3, -3],
+            "leader.segments": [
+                {"type": "constant", "duration": 5, "velocity": [4.5, 0]},
+                turn,
+            ],
+        }
+    )
+    problem = expect(tmp_path, data, "leader.segments[1]", "follower 'f1'", "vehicles[1]")
+    assert "to fly at 5.74 m/s at t = 5.00 s" in problem
+    assert "formation.max_speed 5 m/s" in problem
+    # the same turn at 3.5 m/s asks 4.46 m/s of it: accepted
+    data["leader"]["segments"][0]["velocity"] = [3.5, 0]
+    load_mission(write(tmp_path, data))
+
+
+def test_an_acceleration_beyond_max_accel_is_refused_but_a_turn_entered_at_once_is_not(
+    tmp_path: Path,
+) -> None:
+    data = mutate(
+        **{
+            "formation.max_accel": 1.0,
+            "leader.segments": [
+                {"type": "constant", "duration": 2, "velocity": [1, 0]},
+                {"type": "accelerate", "duration": 1, "forward": 1.2},
+            ],
+        }
+    )
+    problem = expect(
+        tmp_path, data, "leader.segments[1]", "follower 'f1'", "to accelerate at 1.20 m/s²",
+        only=False,
+    )  # fmt: skip
+    assert "formation.max_accel 1 m/s²" in problem
+    # a turn with ramp 0 steps the course rate: the law ramps that step, it is accepted
+    data["leader"]["segments"][1] = {"type": "turn", "duration": 5, "rate": 20, "ramp": 0}
+    load_mission(write(tmp_path, data))
