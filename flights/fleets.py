@@ -181,8 +181,11 @@ class Fleet:
         workdir: str | Path,
         environment: Environment | None = None,
         private_network: bool = False,
+        signing_key: Path | None = None,
     ) -> None:
         self.mission = mission
+        #: our simulator's key file (real stacks get theirs over SETUP_SIGNING)
+        self.signing_key = signing_key
         self.mission_path = str(mission_path)
         self.speedup = speedup
         self.workdir = Path(workdir)
@@ -246,6 +249,8 @@ class SimFleet(Fleet):
                 "--connect", f"udpout:127.0.0.1:{port}"]  # fmt: skip
         if self.flavour:
             args += ["--flavour", self.flavour]
+        if self.signing_key is not None:
+            args += ["--signing-key", str(self.signing_key)]
         path = os.pathsep.join(filter(None, (str(ROOT), os.environ.get("PYTHONPATH"))))
         env = dict(os.environ, PYTHONPATH=path)
         self._spawn(args, ROOT, self.workdir / "vehicles.log", env)

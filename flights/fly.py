@@ -22,6 +22,7 @@ orphans.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import os
 import shutil
 import signal
@@ -33,6 +34,8 @@ from pathlib import Path
 
 from flights import netns
 from flights.fleets import KINDS, ROOT, Environment, StackNotFound, die_with_parent, make_fleet
+from gcs.signing import install as install_key
+from mission import wire
 from mission.loader import MissionError, load_mission
 
 #: Seconds to wait for the GCS to exit after SIGINT before it is killed.
@@ -73,6 +76,7 @@ def fly(
     gcs_args: list[str] | None = None,
     logs: Path | None = None,
     private_network: bool | None = None,
+    signing_key: Path | None = None,
 ) -> int:
     """Run vehicles and GCS until the GCS ends (or SIGINT/SIGTERM); returns the GCS's status.
 
@@ -80,9 +84,14 @@ def fly(
     working directory per real instance); without it they go to a temporary
     folder, removed afterwards. ``private_network`` (default: as root, for real
     stacks) enters a private network namespace first; it is irreversible for
-    this process.
+    this process. ``signing_key`` (a key file, mission.wire.signing_key) signs the
+    flight: our simulator gets it on its command line, each ArduCopter SITL instance
+    over SETUP_SIGNING on its first serial port (a trusted link, gcs/signing.py)
+    before the GCS starts with it.
     """
     mission = load_mission(mission_path)
+    if signing_key is not None and vehicles == "px4-sih":
+        raise StackNotFound("--signing-key: signing PX4 SIH is not supported here yet")
     if private_network is None:
         private_network = vehicles != "sim" and netns.can_unshare()
     if private_network:
@@ -94,6 +103,7 @@ def fly(
     fleet = make_fleet(
         vehicles, mission, mission_path, speedup=speedup, workdir=workdir, flavour=flavour,
         environment=environment, private_network=private_network,
+        signing_key=signing_key if vehicles == "sim" else None,
     )  # fmt: skip
     stopping = False
 
@@ -106,6 +116,15 @@ def fly(
     try:
         links = fleet.start()
         gcs = [mission_path, "--speedup", f"{speedup:g}", *(gcs_args or [])]
+        if signing_key is not None:
+            key = wire.signing_key(signing_key)
+            if vehicles != "sim":
+                sysids = {v.sysid for v in mission.vehicles}
+                signed = asyncio.run(install_key(links[0], key, sysids, timeout=120.0))
+                if signed != sysids:
+                    print(f"fly: not signing: {sorted(sysids - signed)}", file=sys.stderr)
+                    return 1
+            gcs += ["--signing-key", str(signing_key)]
         for link in links:
             gcs += ["--listen", link]
         ground = start_gcs(gcs, logs / "gcs.log" if logs else None)
@@ -170,6 +189,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--summary", help="GCS summary JSON path")
     p.add_argument("--duration", type=float, help="formation phase length, flight seconds")
     p.add_argument("--quiet", action="store_true", help="no live status block")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="sign the flight (MAVLink 2): vehicles and GCS share this key")  # fmt: skip
     args = p.parse_args(argv)
     extra = []
     for flag in ("tlog", "summary", "duration"):
@@ -187,8 +208,9 @@ def main(argv: list[str] | None = None) -> int:
             os.path.abspath(args.mission), vehicles=args.vehicles, speedup=args.speedup,
             flavour=args.flavour, environment=environment_of(args), gcs_args=extra,
             logs=Path(args.logs).absolute() if args.logs else None, private_network=private,
+            signing_key=Path(args.signing_key).absolute() if args.signing_key else None,
         )  # fmt: skip
-    except (MissionError, StackNotFound) as err:
+    except (MissionError, StackNotFound, wire.SigningKeyError) as err:
         print(f"fly: {err}", file=sys.stderr)
         return 2
 

@@ -22,6 +22,7 @@ from pathlib import Path
 from gcs.station import run_live
 from mission.connection import ConnectionStringError, parse_connection
 from mission.loader import MissionError, load_mission
+from mission.wire import SigningKeyError, signing_key
 
 
 def parser() -> argparse.ArgumentParser:
@@ -62,6 +63,13 @@ def parser() -> argparse.ArgumentParser:
         default=1.0,
         help="GCS clock speed; must match the vehicles' --speedup",
     )
+    p.add_argument(
+        "--signing-key",
+        metavar="FILE",
+        help="MAVLink 2 signing: sign everything sent, hear only correctly signed new frames "
+        "(replays and stale timestamps refused and counted in the summary); the key is 32 raw "
+        "bytes, 64 hex digits or a passphrase (SHA-256, as MAVProxy's signing setup)",
+    )
     p.add_argument("--summary", metavar="PATH", help="also write the end-of-flight summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no live status block (log lines only)")
     p.add_argument("--progress", action="store_true", help="a one-line progress report instead")
@@ -95,7 +103,12 @@ def main(argv: list[str] | None = None) -> int:
     if not args.speedup > 0:
         print("gcs: --speedup must be positive", file=sys.stderr)
         return 2
-    summary = asyncio.run(_run(mission, args))
+    try:
+        key = signing_key(args.signing_key) if args.signing_key else None
+    except SigningKeyError as err:
+        print(f"gcs: --signing-key: {err}", file=sys.stderr)
+        return 2
+    summary = asyncio.run(_run(mission, args, key))
     if args.summary:
         Path(args.summary).parent.mkdir(parents=True, exist_ok=True)
         Path(args.summary).write_text(json.dumps(summary, indent=2))
@@ -116,7 +129,7 @@ def exit_status(summary: dict) -> tuple[int, str]:
     return 0, "ok"
 
 
-async def _run(mission, args) -> dict:
+async def _run(mission, args, key: bytes | None) -> dict:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -133,6 +146,7 @@ async def _run(mission, args) -> dict:
         status=None if args.quiet else sys.stdout,
         progress=args.progress,
         commands=commands,
+        signing_key=key,
     )
 
 

@@ -9,7 +9,8 @@ Connection strings are the ones a MAVProxy/mavutil user knows
   from a second address is counted as a conflict and its packets from there
   dropped, however long the first address has been silent: nobody takes a
   vehicle's place by waiting out its link. Only the operator moves it
-  (``move``, logged; a vehicle that restarted on a new port).
+  (``move``, logged; a vehicle that restarted on a new port), or, with
+  signing on, a correctly signed new frame from the new address.
 * ``udpout:HOST:PORT`` sends to one address (a vehicle or a router).
 * ``tcp:HOST:PORT`` connects out (ArduPilot SITL's 5760) and reconnects;
   ``tcpin:HOST:PORT`` accepts connections.
@@ -33,7 +34,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from mission.connection import Connection, parse_connection
-from mission.wire import Counters, FrameDecoder, Message
+from mission.wire import Counters, FrameDecoder, Message, Signing
 
 log = logging.getLogger("gcs.link")
 
@@ -76,11 +77,18 @@ class LinkStats:
 class Link:
     """Base of all links: decoding, counters and the message callback."""
 
-    def __init__(self, connection: Connection, on_message: OnMessage) -> None:
+    def __init__(
+        self, connection: Connection, on_message: OnMessage, signing: Signing | None = None
+    ) -> None:
         self.connection = connection
         self.on_message = on_message
         self.stats = LinkStats()
         self.sysids: set[int] = set()  # vehicles heard on this link
+        #: MAVLink 2 signing: only correctly signed, new frames are handed on
+        self.signing = signing
+
+    def _decoder_for(self, stream: bool) -> FrameDecoder:
+        return FrameDecoder(stream=stream, counters=self.stats.rx, signing=self.signing)
 
     @property
     def name(self) -> str:
@@ -118,9 +126,11 @@ class Link:
 class _DatagramLink(Link, asyncio.DatagramProtocol):
     """What both UDP links share: one socket, a per-datagram decoder, closing."""
 
-    def __init__(self, connection: Connection, on_message: OnMessage) -> None:
-        super().__init__(connection, on_message)
-        self._decoder = FrameDecoder(counters=self.stats.rx)
+    def __init__(
+        self, connection: Connection, on_message: OnMessage, signing: Signing | None = None
+    ) -> None:
+        super().__init__(connection, on_message, signing)
+        self._decoder = self._decoder_for(stream=False)
         self.transport: asyncio.DatagramTransport | None = None
 
     @property
@@ -144,8 +154,10 @@ class UdpInLink(_DatagramLink):
 
     Address = tuple[str, int]
 
-    def __init__(self, connection: Connection, on_message: OnMessage) -> None:
-        super().__init__(connection, on_message)
+    def __init__(
+        self, connection: Connection, on_message: OnMessage, signing: Signing | None = None
+    ) -> None:
+        super().__init__(connection, on_message, signing)
         self._pins: dict[int, UdpInLink.Address] = {}
         #: the newest second address each pinned sysid was claimed from
         self._claims: dict[int, UdpInLink.Address] = {}
@@ -160,6 +172,14 @@ class UdpInLink(_DatagramLink):
         def accept(sysid: int) -> bool:
             pinned = self._pins.setdefault(sysid, addr)
             if pinned == addr:
+                return True
+            if self.signing is not None:  # signed and new: only a key holder sent it
+                log.warning(
+                    "%s: sysid %d moved from %s:%d to %s:%d (a signed frame)",
+                    self.name, sysid, *pinned, *addr,
+                )  # fmt: skip
+                self._pins[sysid] = addr
+                self._claims.pop(sysid, None)
                 return True
             self.stats.address_conflicts += 1
             self.stats.rx.rejected += 1
@@ -211,8 +231,10 @@ class UdpOutLink(_DatagramLink):
     target's family (IPv4 or IPv6).
     """
 
-    def __init__(self, connection: Connection, on_message: OnMessage) -> None:
-        super().__init__(connection, on_message)
+    def __init__(
+        self, connection: Connection, on_message: OnMessage, signing: Signing | None = None
+    ) -> None:
+        super().__init__(connection, on_message, signing)
         self.target: tuple[str, int] | None = None  # resolved (address, port)
 
     async def open(self) -> None:
@@ -249,8 +271,10 @@ class TcpLink(Link):
     unsent data exceeds ``MAX_TX_BUFFER`` are dropped and counted.
     """
 
-    def __init__(self, connection: Connection, on_message: OnMessage) -> None:
-        super().__init__(connection, on_message)
+    def __init__(
+        self, connection: Connection, on_message: OnMessage, signing: Signing | None = None
+    ) -> None:
+        super().__init__(connection, on_message, signing)
         self._writers: dict[int, asyncio.StreamWriter] = {}  # sysid -> its connection
         self._all: list[asyncio.StreamWriter] = []
         self._tasks: set[asyncio.Task] = set()
@@ -307,7 +331,7 @@ class TcpLink(Link):
         if self._closed:
             writer.close()
             return
-        decoder = FrameDecoder(stream=True, counters=self.stats.rx)
+        decoder = self._decoder_for(stream=True)
         self._all.append(writer)
         self.connections += 1
 
@@ -369,9 +393,11 @@ class SerialLink(Link):
     closed and reopened every ``RECONNECT_EVERY`` s.
     """
 
-    def __init__(self, connection: Connection, on_message: OnMessage) -> None:
-        super().__init__(connection, on_message)
-        self._decoder = FrameDecoder(stream=True, counters=self.stats.rx)
+    def __init__(
+        self, connection: Connection, on_message: OnMessage, signing: Signing | None = None
+    ) -> None:
+        super().__init__(connection, on_message, signing)
+        self._decoder = self._decoder_for(stream=True)
         self._port = None
         self._fd: int | None = None
         self._out = bytearray()
@@ -399,7 +425,7 @@ class SerialLink(Link):
             return
         self._port = port
         self._fd = port.fileno()
-        self._decoder = FrameDecoder(stream=True, counters=self.stats.rx)  # no stale tail
+        self._decoder = self._decoder_for(stream=True)  # no stale tail
         asyncio.get_running_loop().add_reader(self._fd, self._readable)
         log.info("%s: open", self.name)
 
@@ -493,8 +519,11 @@ _KINDS: dict[str, type[Link]] = {
 }
 
 
-def make_link(connection: Connection | str, on_message: OnMessage) -> Link:
-    """A link (not yet open) for a connection string or a parsed Connection."""
+def make_link(
+    connection: Connection | str, on_message: OnMessage, signing: Signing | None = None
+) -> Link:
+    """A link (not yet open) for a connection string or a parsed Connection; with
+    ``signing`` it hands on only correctly signed, new frames."""
     if isinstance(connection, str):
         connection = parse_connection(connection)
-    return _KINDS[connection.kind](connection, on_message)
+    return _KINDS[connection.kind](connection, on_message, signing)

@@ -25,7 +25,7 @@ from gcs.link import Link, make_link
 from gcs.manager import Manager, Outgoing, Phase
 from gcs.recorder import CycleCsv, Recorder
 from mission.model import Mission
-from mission.wire import FrameEncoder, Message, mavlink
+from mission.wire import FrameEncoder, Message, Signing, mavlink
 
 log = logging.getLogger("gcs.station")
 
@@ -45,10 +45,11 @@ class GroundStation:
         csv_path: str | Path | None = None,
         *,
         record_received: bool = True,
+        signing: Signing | None = None,
     ) -> None:
         self.mission = mission
         self.manager = Manager(mission)
-        self.encoder = FrameEncoder(mission.gcs.sysid, mavlink.MAV_COMP_ID_MISSIONPLANNER)
+        self.encoder = FrameEncoder(mission.gcs.sysid, mavlink.MAV_COMP_ID_MISSIONPLANNER, signing)
         self.recorder = recorder
         self.record_received = record_received
         names = {v.sysid: (v.name, v.role) for v in mission.vehicles}
@@ -101,6 +102,7 @@ async def run_live(
     status: TextIO | None = sys.stdout,
     progress: bool = False,
     commands: asyncio.Queue[str] | None = None,
+    signing_key: bytes | None = None,
 ) -> dict:
     """Fly ``mission`` over real links until it is done or ``stop`` is set; returns the summary.
 
@@ -108,12 +110,15 @@ async def run_live(
     vehicles' own connections). ``status`` gets the status block about once a
     second, or with ``progress`` a single progress line (phase, flight time,
     segment, worst slot error). Lines put in ``commands`` are operator commands
-    (gcs/console.py), run between ticks.
+    (gcs/console.py), run between ticks. With ``signing_key`` everything sent is
+    signed and only correctly signed new frames are heard (mission.wire.Signing); the
+    summary's ``signing`` counts what was refused.
     """
     stop = stop or asyncio.Event()
     clock = WallClock(speedup)
     recorder = Recorder(tlog, clock.epoch) if tlog is not None else None
-    core = GroundStation(mission, recorder, csv_path)
+    signing = Signing(signing_key) if signing_key is not None else None
+    core = GroundStation(mission, recorder, csv_path, signing=signing)
     routes: dict[int, Link] = {}
     opened: list[Link] = []
 
@@ -130,7 +135,7 @@ async def run_live(
     names = list(links) if links else [*mission.gcs.links, *_vehicle_links(mission)]
     try:
         for name in dict.fromkeys(names):
-            link = make_link(name, on_message)
+            link = make_link(name, on_message, signing)
             await link.open()
             opened.append(link)
             log.info("listening on %s", link.name)
@@ -162,6 +167,11 @@ async def run_live(
         core.close()
     summary = core.manager.summary()
     summary["links"] = {link.name: link.stats.as_dict() for link in opened}
+    if signing is not None:
+        summary["signing"] = {
+            key: sum(getattr(link.stats.rx, key) for link in opened)
+            for key in ("packets", "unsigned", "bad_signature", "replayed", "stale_timestamp")
+        }
     if status is not None:
         print(format_summary(summary), file=status, flush=True)
     return summary

@@ -14,7 +14,10 @@ serial) keep the undecoded tail for the next read.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import hashlib
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -53,6 +56,13 @@ class Counters:
     oversized: int = 0
     garbage_bytes: int = 0
     rejected: int = 0
+    #: With signing on (``Signing``): frames refused for carrying no signature, a wrong
+    #: one, a timestamp not after their stream's last (a replay), or a new stream's
+    #: timestamp more than a minute old.
+    unsigned: int = 0
+    bad_signature: int = 0
+    replayed: int = 0
+    stale_timestamp: int = 0
 
     @property
     def dropped(self) -> int:
@@ -64,6 +74,10 @@ class Counters:
             + self.truncated
             + self.oversized
             + self.rejected
+            + self.unsigned
+            + self.bad_signature
+            + self.replayed
+            + self.stale_timestamp
         )
 
     def as_dict(self) -> dict[str, int]:
@@ -91,6 +105,101 @@ def frame_length(buf: bytes | bytearray, i: int) -> int | None:
     return 10 + buf[i + 1] + 2 + (_SIGNATURE_LEN if flags & _IFLAG_SIGNED else 0)
 
 
+class SigningKeyError(ValueError):
+    """A signing key file that cannot be read or holds no usable key."""
+
+
+#: MAVLink 2 signing timestamps count 10 µs units from 2015-01-01 00:00 UTC.
+SIGNING_EPOCH = 1420070400.0
+#: A stream not heard before is accepted if its timestamp is at most this old, 10 µs
+#: units (one minute, as the MAVLink signing specification and pymavlink say).
+NEW_STREAM_AGE = 6_000_000
+
+
+def signing_timestamp(unix_time: float | None = None) -> int:
+    """The signing timestamp of ``unix_time`` (default: now), 10 µs units since 2015."""
+    t = time.time() if unix_time is None else unix_time
+    return max(int((t - SIGNING_EPOCH) * 100_000), 0)
+
+
+def signing_key(path: str | Path) -> bytes:
+    """The 32-byte secret key in ``path``: 32 raw bytes, 64 hex digits, or a passphrase
+    (any other text, one line), hashed with SHA-256 as MAVProxy's ``signing setup``
+    does. Raises SigningKeyError naming the file."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as err:
+        raise SigningKeyError(f"{path}: cannot read the signing key: {err.strerror}") from None
+    if len(data) == 32:
+        return data
+    try:
+        text = data.decode("utf-8").strip()
+    except UnicodeDecodeError:
+        raise SigningKeyError(
+            f"{path}: not a signing key: {len(data)} bytes that are not text "
+            "(a key is 32 raw bytes, 64 hex digits or a passphrase)"
+        ) from None
+    if not text:
+        raise SigningKeyError(f"{path}: the signing key file is empty")
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text)
+        except ValueError:
+            pass
+    return hashlib.sha256(text.encode("utf-8")).digest()
+
+
+@dataclass
+class Signing:
+    """MAVLink 2 message signing with one secret key.
+
+    An encoder given it signs every frame (pymavlink's packing; timestamps from the
+    wall clock, never going back); a decoder given it accepts only frames whose signature is right
+    and whose timestamp is after the last one of the same stream (link id, sysid,
+    compid), a new stream's at most a minute old. The signature is checked
+    before the timestamp is believed, so a forged frame cannot move a stream's
+    timestamp on and lock its genuine frames out (pymavlink's own check does).
+    """
+
+    key: bytes
+    link_id: int = 0
+    streams: dict[tuple[int, int, int], int] = field(default_factory=dict)
+    _last_sent: int = 0
+
+    def __post_init__(self) -> None:
+        if len(self.key) != 32:
+            raise SigningKeyError(f"a signing key is 32 bytes, got {len(self.key)}")
+
+    def next_timestamp(self) -> int:
+        """The timestamp for the next frame sent: now, and after the last one."""
+        self._last_sent = max(signing_timestamp(), self._last_sent + 1)
+        return self._last_sent
+
+    def check(self, frame: bytes, counters: Counters) -> bool:
+        """Whether a received frame is correctly signed and new; counts the refusals."""
+        if frame[0] != STX_V2 or not frame[2] & _IFLAG_SIGNED:
+            counters.unsigned += 1
+            return False
+        if hashlib.sha256(self.key + frame[:-6]).digest()[:6] != frame[-6:]:
+            counters.bad_signature += 1
+            return False
+        link_id = frame[-13]
+        stamp = int.from_bytes(frame[-12:-6], "little")
+        stream = (link_id, frame[5], frame[6])
+        last = self.streams.get(stream)
+        if last is not None and stamp <= last:
+            counters.replayed += 1
+            return False
+        if last is None and stamp + NEW_STREAM_AGE < max(signing_timestamp(), self._newest()):
+            counters.stale_timestamp += 1
+            return False
+        self.streams[stream] = stamp
+        return True
+
+    def _newest(self) -> int:
+        return max(self.streams.values(), default=0)
+
+
 class FrameDecoder:
     """Splits bytes into MAVLink 1/2 frames and decodes them, counting losses.
 
@@ -98,9 +207,17 @@ class FrameDecoder:
     not raise on any input.
     """
 
-    def __init__(self, *, stream: bool = False, counters: Counters | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        stream: bool = False,
+        counters: Counters | None = None,
+        signing: Signing | None = None,
+    ) -> None:
         self.stream = stream
         self.counters = counters if counters is not None else Counters()
+        #: with a Signing, only correctly signed new frames are returned
+        self.signing = signing
         self._mav = mavlink.MAVLink(None)
         self._tail = bytearray()
 
@@ -186,6 +303,8 @@ class FrameDecoder:
         if isinstance(msg, mavlink.MAVLink_unknown):
             c.unknown_id += 1
             return None
+        if self.signing is not None and not self.signing.check(frame, c):
+            return None
         c.packets += 1
         if frame[0] == STX_V1:
             c.mavlink1 += 1
@@ -193,14 +312,22 @@ class FrameDecoder:
 
 
 class FrameEncoder:
-    """Packs messages as MAVLink 2 frames from one (sysid, compid), with its own sequence."""
+    """Packs messages as MAVLink 2 frames from one (sysid, compid), with its own sequence;
+    signed when given a Signing."""
 
-    def __init__(self, sysid: int, compid: int) -> None:
+    def __init__(self, sysid: int, compid: int, signing: Signing | None = None) -> None:
         self._mav = mavlink.MAVLink(None, sysid, compid)
         self.sysid = sysid
         self.compid = compid
+        self.signing = signing
+        if signing is not None:
+            self._mav.signing.secret_key = signing.key
+            self._mav.signing.link_id = signing.link_id
+            self._mav.signing.sign_outgoing = True
 
     def encode(self, msg: Message) -> bytes:
+        if self.signing is not None:
+            self._mav.signing.timestamp = self.signing.next_timestamp()
         frame = bytes(msg.pack(self._mav))
         self._mav.seq = (self._mav.seq + 1) % 256
         return frame

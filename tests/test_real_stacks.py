@@ -16,9 +16,13 @@ which swings the leader's velocity frame (and every slot 2.8 m behind it) by up
 to 15 degrees. The bounds below are what that allows (README, "Real autopilots").
 """
 
+import json
+import re
 import signal
+import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -38,6 +42,7 @@ from stacks import (
 from test_flight_udp import alive, children, wait_for
 
 from flights.report import PLOTS
+from mission.wire import FrameEncoder, Signing, mavlink
 
 WIND = ("--wind", "5", "--turbulence", "2", "--wind-dir", "45")
 
@@ -198,3 +203,56 @@ def test_a_real_fleet_is_torn_down_with_nothing_left_running(kind, binary, sig):
     proc.send_signal(sig)
     proc.wait(timeout=60)
     assert wait_for(lambda: not any(alive(k) for k in kids), 20), "instances left running"
+
+
+@needs_arducopter
+def test_arducopter_sitl_flies_signed_and_a_forged_leader_moves_nothing(tmp_path):
+    """``scripts/fly --signing-key``: each ArduCopter SITL gets the key over SETUP_SIGNING
+    on its first serial port (ArduPilot's trusted link), then signs everything; the GCS
+    hears only signed frames. A forger claims the leader at the GCS's port all flight
+    (unsigned, and signed with a wrong key, 50 m away): refused, counted, nothing moves."""
+    key = tmp_path / "fleet.key"
+    key.write_text("formation-gcs real-stack key\n")
+    logs, summary = tmp_path / "logs", tmp_path / "summary.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "flights.fly", str(PAIR), "--vehicles", "arducopter-sitl",
+         "--speedup", "4", "--network", "host", "--signing-key", str(key), "--quiet",
+         "--summary", str(summary), "--logs", str(logs), "--duration", "30"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    forged = 0
+    try:
+        port = wait_for_gcs_port(logs / "gcs.log", proc)
+        unsigned, wrong = FrameEncoder(1, 1), FrameEncoder(1, 1, Signing(bytes(32)))
+        far = mavlink.MAVLink_local_position_ned_message(0, 50.0, 50.0, -3.0, 0, 0, 0)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as forger:
+            while proc.poll() is None:
+                for enc in (unsigned, wrong):
+                    far.time_boot_ms = int(time.monotonic() * 1000) % 2**32
+                    forger.sendto(enc.encode(far), ("127.0.0.1", port))
+                    forged += 1
+                time.sleep(0.05)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err[-3000:]
+    result = json.loads(summary.read_text())
+    assert result["phase"] == "done" and result["lost"] == []
+    assert result["formation"]["time_to_form"] is not None
+    s = result["signing"]
+    assert s["unsigned"] + s["bad_signature"] >= 0.9 * forged > 100, (s, forged)
+    assert s["packets"] > 2000  # ArduCopter's own frames, every one signed
+    gcs_log = (logs / "gcs.log").read_text()
+    assert "moved" not in gcs_log and "claimed" not in gcs_log
+
+
+def wait_for_gcs_port(log: Path, proc: subprocess.Popen, timeout: float = 180.0) -> int:
+    """The UDP port the GCS of a ``flights.fly`` run listens on, from its log."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and proc.poll() is None:
+        if log.exists():
+            m = re.search(r"listening on udpin:127\.0\.0\.1:(\d+)", log.read_text())
+            if m:
+                return int(m.group(1))
+        time.sleep(0.2)
+    raise AssertionError(f"the GCS never said where it listens ({log})")

@@ -38,6 +38,7 @@ import time  # noqa: E402
 
 from mission.connection import ConnectionStringError, parse_connection  # noqa: E402
 from mission.model import DEFAULT_REFERENCE  # noqa: E402
+from mission.wire import SigningKeyError, signing_key  # noqa: E402
 from vehicle_sim.autopilot import Options  # noqa: E402
 from vehicle_sim.endpoint import VehicleSocket  # noqa: E402
 from vehicle_sim.simulator import Simulator, line_specs, mission_specs  # noqa: E402
@@ -113,6 +114,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--duration", type=float, default=None, metavar="S", help="stop after S simulated seconds"
     )
+    p.add_argument(
+        "--signing-key",
+        metavar="FILE",
+        help="MAVLink 2 signing: sign everything sent, accept only signed frames; the key is "
+        "32 raw bytes, 64 hex digits or a passphrase (SHA-256, as MAVProxy's signing setup)",
+    )
     return p
 
 
@@ -134,6 +141,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if not args.speedup > 0:
         print("vehicle_sim: --speedup must be positive", file=sys.stderr)
+        return 2
+    try:
+        key = signing_key(args.signing_key) if args.signing_key else None
+    except SigningKeyError as err:
+        print(f"vehicle_sim: --signing-key: {err}", file=sys.stderr)
         return 2
     reference = DEFAULT_REFERENCE
     if args.mission:
@@ -178,12 +190,13 @@ def main(argv: list[str] | None = None) -> int:
         reference,
         options=Options(estimate_delay=args.estimate_delay, speedup=args.speedup),
         epoch=time.time(),
+        signing_key=key,
     )
     links = sorted({str(s.connection) for s in specs})
     print(
         f"vehicle_sim: {len(specs)} vehicle(s) sysid {specs[0].sysid}..{specs[-1].sysid}, "
         f"{', '.join(sorted({s.flavour for s in specs}))}, {', '.join(links)}, "
-        f"speedup {args.speedup:g}",
+        f"speedup {args.speedup:g}{', signed' if key is not None else ''}",
         flush=True,
     )
     return asyncio.run(_run(sim, args.speedup, args.duration))

@@ -26,7 +26,7 @@ import numpy as np
 from mission import geo
 from mission.connection import Connection
 from mission.geo import Geodetic
-from mission.wire import Counters, FrameDecoder, FrameEncoder, Message, mavlink
+from mission.wire import Counters, FrameDecoder, FrameEncoder, Message, Signing, mavlink
 from vehicle_sim.autopilot import (
     ACCEPTED,
     DENIED,
@@ -116,7 +116,14 @@ class Endpoint:
     ``epoch`` is the Unix time at boot, for the messages that carry one.
     """
 
-    def __init__(self, autopilot: Autopilot, reference: Geodetic, *, epoch: float = 0.0) -> None:
+    def __init__(
+        self,
+        autopilot: Autopilot,
+        reference: Geodetic,
+        *,
+        epoch: float = 0.0,
+        signing: Signing | None = None,
+    ) -> None:
         self.ap = autopilot
         self.sysid = autopilot.sysid
         self.reference = reference
@@ -124,6 +131,7 @@ class Endpoint:
         self.counters = Counters()
         self._decoder = FrameDecoder(counters=self.counters)
         self._encoder = FrameEncoder(self.sysid, COMPONENT)
+        self._use_signing(signing)
         self._intervals: dict[int, float] = {
             msg_id: 1.0 / hz for msg_id, hz in _DEFAULT_RATES[autopilot.flavour].items()
         }
@@ -158,6 +166,7 @@ class Endpoint:
             "PARAM_REQUEST_LIST": self._on_param_request_list,
             "PARAM_REQUEST_READ": self._on_param_request_read,
             "PARAM_SET": self._on_param_set,
+            "SETUP_SIGNING": self._on_setup_signing,
             "TIMESYNC": self._on_timesync,
             "SET_GPS_GLOBAL_ORIGIN": self._on_set_gps_origin,
             "FILE_TRANSFER_PROTOCOL": self._on_ftp,
@@ -165,6 +174,27 @@ class Endpoint:
         }
 
     # ---- I/O-free interface ---------------------------------------------------
+    def _use_signing(self, signing: Signing | None) -> None:
+        """Sign everything sent and accept only signed frames (None: neither)."""
+        self.signing = signing
+        self._decoder.signing = signing
+        self._encoder = FrameEncoder(self.sysid, COMPONENT, signing)
+
+    def _on_setup_signing(self, msg: Message, t: float) -> None:
+        """SETUP_SIGNING installs a key (all zero with timestamp 0: signing off), as
+        ArduPilot does, but never in flight. Once a key is in, only a signed SETUP_SIGNING
+        can change it (the decoder refuses the rest)."""
+        if self.ap.armed:
+            self._queue_text(mavlink.MAV_SEVERITY_WARNING, "Signing cannot be set up while armed")
+            return
+        key = bytes(msg.secret_key)
+        if not any(key) and msg.initial_timestamp == 0:
+            self._use_signing(None)
+            self._queue_text(mavlink.MAV_SEVERITY_INFO, "Signing off")
+            return
+        self._use_signing(Signing(key))
+        self._queue_text(mavlink.MAV_SEVERITY_INFO, "Signing key installed")
+
     def receive(self, data: bytes, t: float) -> list[bytes]:
         """Handle one datagram from a ground station; returns the frames to send back."""
         for msg, _ in self._decoder.feed(data):

@@ -22,6 +22,7 @@ import numpy as np
 
 from mission.connection import Connection
 from mission.geo import Geodetic
+from mission.wire import Signing
 from vehicle_sim.autopilot import FLAVOURS, Autopilot, Options
 from vehicle_sim.endpoint import Endpoint, VehicleSocket
 from vehicle_sim.vehicles import Vehicles
@@ -58,7 +59,11 @@ class Simulator:
         options: Options | None = None,
         physics_dt: float = 0.001,
         epoch: float = 0.0,
+        signing_key: bytes | None = None,
     ) -> None:
+        """``signing_key``: every vehicle signs what it sends and accepts only signed
+        frames (MAVLink 2 signing, mission.wire.Signing); None: until a ground station
+        installs a key with SETUP_SIGNING."""
         if not specs:
             raise ValueError("no vehicles to simulate")
         sysids = [s.sysid for s in specs]
@@ -87,7 +92,8 @@ class Simulator:
             origin = np.array(s.origin if s.origin is not None else s.ground, dtype=float)
             ap = FLAVOURS[s.flavour](self.vehicles, i, s.sysid, origin, options)
             self.autopilots.append(ap)
-            self.endpoints.append(Endpoint(ap, reference, epoch=epoch))
+            signing = Signing(signing_key) if signing_key is not None else None
+            self.endpoints.append(Endpoint(ap, reference, epoch=epoch, signing=signing))
         self.t = 0.0
         self._frames = 0
 

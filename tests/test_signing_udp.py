@@ -1,0 +1,176 @@
+"""A signed flight over loopback UDP: ``vehicle_sim --signing-key`` and ``gcs --signing-key``
+with a relay between them that records every frame, and a forger.
+
+The forger claims the leader before the vehicles exist (unsigned, and signed with a
+wrong key), replays genuine leader frames through the leader's own path in flight,
+and sends the leader an unsigned force-disarm. Each is refused and counted; the
+formation flies as if none of it happened.
+"""
+
+from __future__ import annotations
+
+import json
+import select
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from conftest import start_sim
+
+from mission.wire import FrameDecoder, FrameEncoder, Signing, mavlink
+
+ROOT = Path(__file__).resolve().parent.parent
+PAIR = ROOT / "mission" / "pair_straight.yaml"
+PASSPHRASE = "formation-gcs test key"
+
+
+def bound() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    return s
+
+
+class Relay(threading.Thread):
+    """Vehicles -> relay -> GCS and back, one upstream socket per vehicle address (so
+    the GCS sees one address per vehicle); keeps the leader's frames as they passed."""
+
+    def __init__(self, gcs: tuple[str, int]) -> None:
+        super().__init__(daemon=True)
+        self.gcs = gcs
+        self.down = bound()
+        self.up: dict[tuple[str, int], socket.socket] = {}
+        self.leader_frames: list[bytes] = []
+        self.leader_up: socket.socket | None = None
+        self.leader_addr: tuple[str, int] | None = None
+        self.stop = threading.Event()
+        self._decoder = FrameDecoder()
+
+    @property
+    def port(self) -> int:
+        return self.down.getsockname()[1]
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            socks = [self.down, *self.up.values()]
+            for s in select.select(socks, [], [], 0.05)[0]:
+                data, addr = s.recvfrom(65536)
+                if s is self.down:
+                    up = self.up.get(addr)
+                    if up is None:
+                        up = self.up[addr] = bound()
+                    up.sendto(data, self.gcs)
+                    for msg, frame in self._decoder.feed(data):
+                        if msg.get_srcSystem() == 1:
+                            self.leader_up, self.leader_addr = up, addr
+                            self.leader_frames.append(frame)
+                else:
+                    vehicle = next(a for a, u in self.up.items() if u is s)
+                    self.down.sendto(data, vehicle)
+
+
+def test_a_signed_flight_refuses_forgeries_replays_and_unsigned_commands(tmp_path: Path) -> None:
+    key_file = tmp_path / "fleet.key"
+    key_file.write_text(PASSPHRASE + "\n")
+    gcs_port = free_port()
+    gcs_addr = ("127.0.0.1", gcs_port)
+    summary = tmp_path / "summary.json"
+    gcs = subprocess.Popen(
+        [sys.executable, "-m", "gcs", str(PAIR), "--listen", f"udpin:127.0.0.1:{gcs_port}",
+         "--speedup", "5", "--signing-key", str(key_file), "--summary", str(summary),
+         "--quiet"],
+        cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    relay = Relay(gcs_addr)
+    relay.start()
+    forger = bound()
+    sim = None
+    try:
+        time.sleep(1.0)
+        unsigned, wrong_key = FrameEncoder(1, 1), FrameEncoder(1, 1, Signing(bytes(32)))
+        far = mavlink.MAVLink_local_position_ned_message(1000, 50.0, 50.0, -3.0, 0, 0, 0)
+        hb = mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 217, 4, 4, 3
+        )
+        for _ in range(10):  # the forger claims the leader first
+            for enc in (unsigned, wrong_key):
+                forger.sendto(enc.encode(hb) + enc.encode(far), gcs_addr)
+            time.sleep(0.02)
+        sim = start_sim(
+            "--mission", str(PAIR), "--connect", f"udpout:127.0.0.1:{relay.port}",
+            "--speedup", "5", "--estimate-delay", "2", "--signing-key", str(key_file),
+        )  # fmt: skip
+        deadline = time.monotonic() + 60
+        while len(relay.leader_frames) < 200 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(4.0)  # in the formation by now
+        assert relay.leader_up is not None and relay.leader_addr is not None
+        # genuine leader frames again, along the leader's own path: replays
+        for frame in relay.leader_frames[100:120]:
+            relay.leader_up.sendto(frame, gcs_addr)
+        # an unsigned force-disarm to the leader, along the GCS's path to it
+        disarm = mavlink.MAVLink_command_long_message(
+            1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0
+        )
+        for _ in range(5):
+            relay.down.sendto(FrameEncoder(255, 190).encode(disarm), relay.leader_addr)
+        _, err = gcs.communicate(timeout=90)
+    finally:
+        relay.stop.set()
+        gcs.kill()
+        if sim is not None:
+            sim.terminate()
+            sim.communicate(timeout=10)
+        forger.close()
+    assert gcs.returncode == 0, err[-3000:]
+    result = json.loads(summary.read_text())
+    assert result["phase"] == "done" and result["lost"] == []
+    assert result["formation"]["time_to_form"] is not None
+    signing = result["signing"]
+    assert signing["unsigned"] >= 20  # the forger's first claims
+    assert signing["bad_signature"] >= 20  # and those signed with the wrong key
+    assert signing["replayed"] >= 20  # every replayed frame
+    assert signing["packets"] > 1000  # the vehicles' own, all signed
+    assert result["strangers"] == {} or 1 not in result["strangers"]
+    assert "moved" not in err  # nobody took the leader's pin
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def install(key: Path, port: int, *extra: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "gcs.signing", str(key), f"udpin:127.0.0.1:{port}",
+         "--sysids", "3", "--timeout", "8", *extra],
+        cwd=ROOT, capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+
+
+def test_a_key_is_installed_with_setup_signing_and_changed_only_with_the_old_one(
+    tmp_path: Path,
+) -> None:
+    first, second = tmp_path / "first.key", tmp_path / "second.key"
+    first.write_text("first passphrase\n")
+    second.write_text("second passphrase\n")
+    port = free_port()
+    sim = start_sim(
+        "--sysid", "3", "--connect", f"udpout:127.0.0.1:{port}", "--estimate-delay", "1"
+    )  # fmt: skip
+    try:
+        done = install(first, port)
+        assert done.returncode == 0, done.stderr
+        assert "1 vehicle(s) sign with the key" in done.stdout
+        # now only a signed SETUP_SIGNING is heard: an unsigned one changes nothing
+        refused = install(second, port)
+        assert refused.returncode == 1 and "not signing with the key: [3]" in refused.stderr
+        changed = install(second, port, "--old-key", str(first))
+        assert changed.returncode == 0, changed.stderr
+    finally:
+        sim.terminate()
+        sim.communicate(timeout=10)
