@@ -52,12 +52,6 @@ DRIFT_PERIOD = 5.0
 DRIFT_PERIODS = 4
 #: A sample is taken to be at most this much older than its arrival, s.
 MAX_LATE = 0.5
-#: The difference between the rate a vehicle's position estimate moves at and the
-#: velocity it reports is filtered with this time constant, s ...
-RATE_BIAS_TAU = 2.0
-#: ... each sample's difference clipped to this, per axis (an estimator's position
-#: reset, a jump, is not a rate), m/s.
-MAX_RATE_BIAS = 1.0
 
 FLAVOUR_OF_AUTOPILOT = {
     mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot",
@@ -80,10 +74,6 @@ class VehicleState:
     local_pos: np.ndarray | None = None
     local_vel: np.ndarray | None = None
     boot_time: float | None = None
-    #: How much faster its position estimate moves than its reported velocity says,
-    #: NED m/s (measured: PX4 SIH's EKF up to 0.7 m/s for tens of seconds, ArduCopter's
-    #: under 0.04 m/s). ``ground_vel`` is the velocity corrected by it.
-    rate_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
     #: When the newest sample arrived, and when it was taken, on the GCS clock (s).
     position_at: float | None = None
     sample_at: float | None = None
@@ -136,12 +126,6 @@ class VehicleState:
     @property
     def armed(self) -> bool:
         return bool(self.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-
-    @property
-    def ground_vel(self) -> np.ndarray | None:
-        """The rate its position estimate moves at, NED m/s: the reported velocity plus
-        ``rate_bias`` (None before the first sample)."""
-        return None if self.local_vel is None else self.local_vel + self.rate_bias
 
     @property
     def common_pos(self) -> np.ndarray | None:
@@ -260,13 +244,6 @@ class Fleet:
                 s.least_delay, s.least_since = lag, now
             rise = (CLOCK_DRIFT + s.clock_drift) * (boot - s.boot_time)
             s.clock_offset = max(min(s.clock_offset + rise, lag), lag - MAX_LATE)
-        if s.boot_time is not None and s.local_pos is not None and boot - s.boot_time <= 1.0:
-            dt = boot - s.boot_time
-            gap = (pos - s.local_pos) / dt - 0.5 * (vel + s.local_vel)
-            np.clip(gap, -MAX_RATE_BIAS, MAX_RATE_BIAS, out=gap)
-            s.rate_bias = s.rate_bias + dt / (RATE_BIAS_TAU + dt) * (gap - s.rate_bias)
-        elif s.boot_time is None:
-            s.rate_bias = np.zeros(3)
         s.local_pos, s.local_vel, s.boot_time = pos, vel, boot
         s.position_at = now
         s.sample_at = boot + s.clock_offset

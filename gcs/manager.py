@@ -189,11 +189,10 @@ def _now_position(s: VehicleState, now: float) -> np.ndarray:
     """A vehicle's common-frame position brought forward to ``now`` from its last sample.
 
     Samples of different vehicles are taken at different times, so each is moved
-    on by its age (from the instant it was taken, gcs/fleet.py) at the rate its
-    position moves (``ground_vel``): the law and the figures then compare positions
-    of one instant.
+    on by its age (from the instant it was taken, gcs/fleet.py) at its own
+    velocity: the law and the figures then compare positions of one instant.
     """
-    return s.common_pos + s.ground_vel * _age(s, now)
+    return s.common_pos + s.local_vel * _age(s, now)
 
 
 def _age(s: VehicleState, now: float) -> float:
@@ -215,10 +214,9 @@ def _result_name(result: int) -> str:
 class Cycle:
     """One control cycle for the record: common frame NED, SI; rows in mission order.
 
-    ``pos`` is brought to ``now`` (GCS time) and ``vel`` is the rate each position
-    moves at (``ground_vel``); ``command`` is the velocity setpoint sent (a
-    scripted leader's from its profile, NaN for an external one; a follower's in
-    the terms of the velocity it reports); ``slot`` and ``error`` are NaN for the
+    ``pos`` is brought to ``now`` (GCS time), ``vel`` is each one's reported
+    velocity; ``command`` is the velocity setpoint sent (a scripted leader's from
+    its profile, NaN for an external one); ``slot`` and ``error`` are NaN for the
     leader.
     """
 
@@ -432,13 +430,13 @@ class Manager:
                 log.info("%s (%d) %s", f.name, f.sysid, "is stale" if task.stale else "rejoined")
             if f.common_pos is not None:
                 pos[i] = _now_position(f, now)
-                vel[i] = f.ground_vel
+                vel[i] = f.local_vel
             fresh[i] = ok and task.step == Step.READY and f.armed and self._in_guided(f)
         if coast is None:
             coast = formation.Leader(
                 leader.boot_time,
                 leader.common_pos,
-                leader.ground_vel,
+                leader.local_vel,
                 leader.yaw,
                 _age(leader, now),
             )
@@ -461,7 +459,7 @@ class Manager:
             if cmd.valid[i]:
                 acc = accel[i] if self.params.accel_feedforward else None
                 yaw = None if math.isnan(cmd.yaw[i]) else float(cmd.yaw[i])
-                sent[i] = self._as_reported(f, cmd.vel[i])
+                sent[i] = cmd.vel[i]
                 msg = ap.velocity_setpoint(f.sysid, ms, sent[i], acc, yaw)
             else:
                 msg = ap.velocity_setpoint(f.sysid, ms, np.zeros(3))
@@ -472,18 +470,6 @@ class Manager:
         self._last_cycle = now
         vel[np.isnan(pos[:, 0])] = math.nan
         self._record_cycle(now, cmd, errors, pos, vel, sent)
-        return out
-
-    def _as_reported(self, s: VehicleState, vel: np.ndarray) -> np.ndarray:
-        """The law's velocity (the rate the vehicle's position should move at, NED m/s)
-        in the terms of the velocity it reports and its controller holds: less its
-        horizontal ``rate_bias``, no faster than ``max_speed`` (the vertical channel
-        holds an altitude, whose error corrects itself)."""
-        out = vel.copy()
-        out[:2] -= s.rate_bias[:2]
-        speed = math.hypot(out[0], out[1])
-        if speed > self.params.max_speed:
-            out[:2] *= self.params.max_speed / speed
         return out
 
     def _drag(self, s: VehicleState) -> float:
@@ -525,7 +511,7 @@ class Manager:
         lead, rows = self._leader_row, self._follower_rows
         all_pos = np.full((n, 3), math.nan)
         all_vel = np.full((n, 3), math.nan)
-        all_pos[lead], all_vel[lead] = cmd.leader_pos, self.fleet.leader.ground_vel
+        all_pos[lead], all_vel[lead] = cmd.leader_pos, self.fleet.leader.local_vel
         all_pos[rows], all_vel[rows] = pos, vel
         command = np.full((n, 3), math.nan)
         command[lead] = self._leader_cmd

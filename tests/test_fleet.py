@@ -574,31 +574,3 @@ def test_spoofed_heartbeats_are_rejected_and_counted():
     s = fleet.vehicles[1]
     assert s.armed and s.custom_mode == 4 and s.flavour == "ardupilot"
     assert s.suspect_heartbeats == 2 and s.rejected == 2
-
-
-def test_a_velocity_estimate_that_disagrees_with_its_position_is_measured() -> None:
-    """PX4 SIH's EKF reports a velocity up to 0.7 m/s off the rate its own position moves
-    at, for tens of seconds (ArduCopter's agree within 0.04 m/s). The GCS measures the
-    difference (``rate_bias``) so it can extrapolate and command in position terms; a
-    position reset (a jump) moves it only a little, and a consistent vehicle reads ~0."""
-    fleet = Fleet(make_mission())
-    state = fleet.vehicles[2]
-    rng = np.random.default_rng(2)
-    true_vel, bias = np.array([2.0, 0.0, 0.0]), np.array([0.0, 0.4, 0.0])
-    pos = np.zeros(3)
-    for k in range(400):  # 20 s at 20 Hz; the velocity reads 0.4 m/s east low
-        pos = pos + (true_vel + bias) * 0.05
-        noisy = pos + np.append(rng.normal(0.0, 0.02, 2), 0.0)
-        fleet.handle(wire(local_position(1000 + 50 * k, noisy, true_vel), 2), now=1.0 + 0.05 * k)
-    np.testing.assert_allclose(state.rate_bias, bias, atol=0.08)
-    np.testing.assert_allclose(state.ground_vel, true_vel + bias, atol=0.08)
-    before = state.rate_bias.copy()
-    jumped = pos + np.array([1.5, 0.0, 0.0])  # an EKF position reset
-    fleet.handle(wire(local_position(1000 + 50 * 400, jumped, true_vel), 2), now=21.05)
-    assert np.linalg.norm(state.rate_bias - before) < 0.05
-
-    steady = fleet.vehicles[3]
-    for k in range(200):
-        p = np.array([0.1 * k, 0.0, -3.0])
-        fleet.handle(wire(local_position(1000 + 50 * k, p, (2.0, 0, 0)), 3), now=1.0 + 0.05 * k)
-    np.testing.assert_allclose(steady.rate_bias, 0.0, atol=1e-3)

@@ -265,20 +265,6 @@ def test_a_leader_telemetry_stall_in_the_turn_does_not_misread_the_formation():
     assert worst <= 0.08
 
 
-@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
-def test_vehicles_whose_velocity_disagrees_with_their_position_still_fly_the_paper(flavour):
-    """Every vehicle's estimator reports a velocity 0.4 m/s west of the rate its position
-    moves at, and its velocity loop holds that estimate (PX4 SIH's EKF does this by up to
-    0.7 m/s). The GCS measures the difference per vehicle and commands and extrapolates in
-    position terms: the paper's figures hold (without it the formation never forms: 0.32 m
-    RMS on every leg, the leader's course read 15 degrees off)."""
-    bias = (0.0, 0.4, 0.0)
-    result = fly_offline(PAPER, flavour=flavour, options=Options(velocity_bias=bias))
-    for s in result.station.manager.fleet.vehicles.values():
-        np.testing.assert_allclose(s.rate_bias, bias, atol=0.05)
-    assert_paper_figures(result.summary["formation"])
-
-
 def test_a_scripted_leader_out_of_contact_is_flown_on_its_script_then_held(caplog):
     """The leader's telemetry lost for 5 s (the GCS still flies it along its script): for
     gcs.leader_coast (2 s here) past stale the followers fly on where the script puts

@@ -132,10 +132,6 @@ class Options:
     #: The simulation's speedup. PX4's SITL start-up script sets COM_OF_LOSS_T to it
     #: (1 s of setpoint loss per unit of speedup, in flight seconds); ours does the same.
     speedup: float = 1.0
-    #: An estimator whose velocity disagrees with its position (PX4 SIH's EKF, by up to
-    #: 0.7 m/s for tens of seconds): the velocity reported, and held by the velocity
-    #: loop, is the true one less this, NED m/s; positions are reported true.
-    velocity_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass
@@ -575,8 +571,6 @@ class Autopilot:
             bits |= C.POS_XY | C.POS_Z
         else:
             row[C.SP_VEL] = 0.0
-        # the loop holds the estimated velocity at the target: the true one is off by the bias
-        row[C.SP_VEL] += self.options.velocity_bias
         mode[i] = bits
 
     def can_leave_ground_on_setpoints(self) -> bool:

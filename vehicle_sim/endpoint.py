@@ -342,9 +342,8 @@ class Endpoint:
             return None
         s = self._state()
         ox, oy, oz = self.ap.origin.tolist()
-        bx, by, bz = self.ap.options.velocity_bias
         return mavlink.MAVLink_local_position_ned_message(
-            self._ms(t), s[0] - ox, s[1] - oy, s[2] - oz, s[3] - bx, s[4] - by, s[5] - bz
+            self._ms(t), s[0] - ox, s[1] - oy, s[2] - oz, s[3], s[4], s[5]
         )
 
     def _geodetic(self, world: np.ndarray | list[float]) -> Geodetic:
@@ -357,8 +356,6 @@ class Endpoint:
         # the arithmetic of _geodetic(...).to_mavlink() and euler_of, inlined: this is
         # the most frequent message of a streaming fleet
         x, y, z, vx, vy, vz, w, qx, qy, qz = self._state()[:10]
-        bx, by, bz = self.ap.options.velocity_bias
-        vx, vy, vz = vx - bx, vy - by, vz - bz
         lat, lon, alt = self._plane.geodetic(x, y, z)
         yaw = math.atan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
         return mavlink.MAVLink_global_position_int_message(
