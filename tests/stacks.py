@@ -159,10 +159,14 @@ def assert_agrees_with_the_tlog(
     tolerance: float = 0.03,
     peak_tolerance: float | None = None,
     until: float | None = None,
+    kept: bool = True,
 ) -> None:
     """The GCS's own per-phase RMS agree with the tlog's within ``tolerance`` m, its peaks
     within ``peak_tolerance`` (twice ``tolerance`` unless given); phases from ``until``
-    (flight s) on are not compared.
+    (flight s) on are not compared. With ``kept`` False only the figures over every
+    sample (``rms_all``, ``peak_all``) are: the kept ones start where each count found
+    the formation formed, which on a formation hovering about the 0.3 m threshold (PX4
+    SIH) can be seconds apart.
 
     A peak is one sample: the GCS takes its samples at its control cycles (the leader's
     telemetry instants, followers brought to them at their own velocity), the tlog's
@@ -176,7 +180,9 @@ def assert_agrees_with_the_tlog(
             continue
         p = mine.get(theirs["segment"])
         assert p is not None, theirs["label"]
-        for key, tol in (("rms", tolerance), ("peak", peak_tolerance), ("rms_all", tolerance)):
+        keys = ("rms", "peak", "rms_all") if kept else ("rms_all", "peak_all")
+        for key in keys:
+            tol = peak_tolerance if key.startswith("peak") else tolerance
             if p[key] is None or theirs[key] is None:
                 continue  # formed in this phase by one count and not yet by the other
             assert abs(p[key] - theirs[key]) <= tol, (theirs["label"], key, p, theirs)
