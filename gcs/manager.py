@@ -278,6 +278,7 @@ class Manager:
         self._leader_stale = False
         self._coasting = False  # flying the followers on a stale leader's script
         self._leader_cmd = np.full(3, math.nan)  # last velocity sent to a scripted leader
+        self._leader_start: np.ndarray | None = None  # its local position at formation start
         self._follower_out: dict[int, Message] = {}
         self._params_out: list[Outgoing] = []  # PARAM_SETs of this tick
         #: Vehicles lost during the formation, by name; when each one's trouble began.
@@ -606,6 +607,11 @@ class Manager:
         if ready:
             self.formation_start = now
             self.law_state = formation.LawState()
+            leader = self.fleet.leader
+            if self.profile is not None:
+                task = self.tasks[leader.sysid]
+                self._leader_start = leader.local_pos.copy()
+                self._leader_start[2] = task.ground_z - leader.vehicle.takeoff_altitude
             self._set_phase(Phase.FORMATION, now, f"{self.mission.flight_duration:g} s")
             out += self._formation(now, True)
         return out
@@ -762,18 +768,15 @@ class Manager:
         if not setpoint_due:
             return out
         ms = self._ms(now)
-        if self.profile is not None:
-            # the scripted leader flies the profile's velocities, velocity-only like the
-            # followers: if the GCS dies, every vehicle keeps its last velocity and stops
-            # the same way (a position target would stop the leader sooner, and the
-            # followers behind it would close on it)
+        if self.profile is not None and self._leader_start is not None:
+            # the scripted leader flies the profile's path from where the formation started
             c = self.profile.at(t_rel)
-            vel = np.array([c.vel[0], c.vel[1], self._hold_altitude(leader)])
+            pos = self._leader_start.copy()
+            pos[:2] += self.profile.path(t_rel)
+            vel = np.array([c.vel[0], c.vel[1], 0.0])
             acc = np.array([c.acc[0], c.acc[1], 0.0])
             acc = drag.feedforward(acc, vel, self._drag(leader))
-            out.append(
-                (leader.sysid, ap.velocity_setpoint(leader.sysid, ms, vel, acc, hold_yaw=False))
-            )
+            out.append((leader.sysid, ap.trajectory_setpoint(leader.sysid, ms, pos, vel, acc)))
             self._leader_cmd = vel
         why = self._out_of_hand(leader, now)
         if why == "stale" and self._may_coast(leader, now):
@@ -802,6 +805,7 @@ class Manager:
         along one, and its last sample is no more than ``gcs.leader_coast`` s past stale."""
         return (
             self.profile is not None
+            and self._leader_start is not None
             and leader.sample_at is not None
             and leader.common_pos is not None
             and now - leader.sample_at <= self.gcs.stale_timeout + self.gcs.leader_coast

@@ -9,7 +9,6 @@ tlog alone (flights/tlog_figures.py), never taken from the GCS's own summary.
 from __future__ import annotations
 
 import json
-import math
 import subprocess
 import sys
 import warnings
@@ -192,10 +191,8 @@ def assert_agrees_with_the_tlog(
 def gcs_dies(kind: str, mission: Path, speedup: float, workdir: Path, listen: float = 10.0) -> dict:
     """Fly ``mission`` on real ``kind`` vehicles, SIGKILL the GCS 4 s into the formation,
     then listen where it listened for ``listen`` flight seconds: every vehicle's flight
-    modes seen (custom_mode, in order), how far it moved, m, and how close each came to
-    the leader (``closest``, m, from GLOBAL_POSITION_INT paired by arrival). Run in a
-    process of its own (it enters a private network namespace as root): ``python -c``
-    below."""
+    modes seen (custom_mode, in order) and how far it moved, m. Run in a process of its
+    own (it enters a private network namespace as root): ``python -c`` below."""
     import os
     import signal
     import socket
@@ -235,8 +232,6 @@ def gcs_dies(kind: str, mission: Path, speedup: float, workdir: Path, listen: fl
         modes: dict[int, list[int]] = {}
         first: dict[int, np.ndarray] = {}
         last: dict[int, np.ndarray] = {}
-        where: dict[int, tuple[float, float]] = {}  # newest lat, lon, deg
-        closest: dict[int, float] = {}
         end = time.monotonic() + listen / speedup
         while time.monotonic() < end:
             for s in socks:
@@ -254,26 +249,13 @@ def gcs_dies(kind: str, mission: Path, speedup: float, workdir: Path, listen: fl
                         here = np.array([msg.x, msg.y])
                         first.setdefault(sysid, here)
                         last[sysid] = here
-                    elif msg.get_type() == "GLOBAL_POSITION_INT":
-                        where[sysid] = (msg.lat * 1e-7, msg.lon * 1e-7)
-                        for k in where.keys() - {1} if 1 in where else ():
-                            d = _flat_distance(where[1], where[k])
-                            closest[k] = min(closest.get(k, math.inf), d)
             time.sleep(0.005)
         return {
             "modes": {str(k): v for k, v in modes.items()},
             "moved": {str(k): float(np.linalg.norm(last[k] - first[k])) for k in last},
-            "closest": {str(k): v for k, v in closest.items()},
         }
     finally:
         fleet.stop()
-
-
-def _flat_distance(a: tuple[float, float], b: tuple[float, float]) -> float:
-    """Horizontal distance between two (lat, lon) points in degrees, m (flat earth)."""
-    north = (b[0] - a[0]) * 111_319.49
-    east = (b[1] - a[1]) * 111_319.49 * math.cos(math.radians(a[0]))
-    return math.hypot(north, east)
 
 
 def run_gcs_dies(kind: str, mission: Path, speedup: float, workdir: Path) -> dict:

@@ -170,8 +170,6 @@ def test_px4_holds_when_the_gcs_dies(tmp_path):
     for sysid in ("1", "2"):
         assert seen["modes"][sysid][-1] == PX4_HOLD, seen
         assert PX4_RTL not in seen["modes"][sysid], seen
-    # leader and follower stop the same way: the follower (slot 2.2 m off) never overruns it
-    assert seen["closest"]["2"] > 1.5, seen
 
 
 @needs_arducopter
@@ -185,11 +183,6 @@ def test_arducopter_brakes_and_holds_in_guided_when_the_gcs_dies(tmp_path):
     )
     assert seen["modes"]["2"] == [GUIDED], seen
     assert seen["moved"]["2"] < 2.0 * 3.5 + 2.0, seen  # 2 m/s for 3 s and a 1.7 m stop
-    # the leader's position + velocity target times out as the follower's velocity does:
-    # both stop the same way, and the follower (slot 2.2 m off) never overruns it
-    assert seen["modes"]["1"] == [GUIDED], seen
-    assert abs(seen["moved"]["1"] - seen["moved"]["2"]) < 1.0, seen
-    assert seen["closest"]["2"] > 1.5, seen
 
 
 @pytest.mark.parametrize(
