@@ -257,7 +257,9 @@ def test_sigterm_while_starting_up_is_clean():
     proc = start_sim("--count", "3", "--speedup", "5")
     time.sleep(0.3)  # still importing / compiling
     proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=10)
+    # Python runs the handler between bytecodes: inside numba's compile (a C call, many
+    # seconds with a cold cache on a busy CI machine) the exit waits for it to return
+    _, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     assert "Traceback" not in err
 
