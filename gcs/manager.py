@@ -454,13 +454,11 @@ class Manager:
         accel[held] = drag.feedforward(accel[held], cmd.vel[held], self._drags()[held])
         out: list[Outgoing] = []
         ms = self._ms(now)
-        sent = np.zeros((len(self.followers), 3))
         for i, f in enumerate(self.followers):
             if cmd.valid[i]:
                 acc = accel[i] if self.params.accel_feedforward else None
                 yaw = None if math.isnan(cmd.yaw[i]) else float(cmd.yaw[i])
-                sent[i] = cmd.vel[i]
-                msg = ap.velocity_setpoint(f.sysid, ms, sent[i], acc, yaw)
+                msg = ap.velocity_setpoint(f.sysid, ms, cmd.vel[i], acc, yaw)
             else:
                 msg = ap.velocity_setpoint(f.sysid, ms, np.zeros(3))
             self._follower_out[f.sysid] = msg
@@ -469,7 +467,7 @@ class Manager:
         self.last_errors = errors
         self._last_cycle = now
         vel[np.isnan(pos[:, 0])] = math.nan
-        self._record_cycle(now, cmd, errors, pos, vel, sent)
+        self._record_cycle(now, cmd, errors, pos, vel)
         return out
 
     def _drag(self, s: VehicleState) -> float:
@@ -497,10 +495,8 @@ class Manager:
         errors: np.ndarray,
         pos: np.ndarray,
         vel: np.ndarray,
-        sent: np.ndarray,
     ) -> None:
-        """Keep the cycle (``self.cycle``) and feed the figures; rows in mission order.
-        ``sent`` are the followers' velocity setpoints as sent."""
+        """Keep the cycle (``self.cycle``) and feed the figures; rows in mission order."""
         t_rel = self._t_rel(now)
         if self.profile is not None:
             c = self.profile.at(t_rel)
@@ -515,7 +511,7 @@ class Manager:
         all_pos[rows], all_vel[rows] = pos, vel
         command = np.full((n, 3), math.nan)
         command[lead] = self._leader_cmd
-        command[rows] = sent
+        command[rows] = np.where(cmd.valid[:, None], cmd.vel, 0.0)
         slot = np.full((n, 3), math.nan)
         slot[rows] = cmd.slot_pos
         error = np.full(n, math.nan)

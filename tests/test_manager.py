@@ -66,6 +66,20 @@ class Recorder:
     def at(self, t_rel):
         return next(r for r in self.rows if r["t_rel"] is not None and r["t_rel"] >= t_rel)
 
+    def once_at(self, t_rel, action):
+        """An on_frame hook: record every frame, and call ``action(sim)`` once, at the first
+        frame ``t_rel`` s or more into the formation; its simulation time in ``self.acted``."""
+        self.acted = None
+
+        def on_frame(sim, station):
+            self(sim, station)
+            now = self.rows[-1]["t_rel"]
+            if now is not None and now >= t_rel and self.acted is None:
+                self.acted = sim.t
+                action(sim)
+
+        return on_frame
+
     def between(self, a, b):
         return [r for r in self.rows if r["t_rel"] is not None and a <= r["t_rel"] < b]
 
@@ -302,17 +316,12 @@ def test_a_leader_whose_time_goes_back_restarts_the_law_and_the_formation_flies_
     that goes backwards): the law restarts on the new time, no cycle fails, and the
     followers keep their slots."""
     rec = Recorder()
-    reset = {}
 
-    def on_frame(sim, station):
-        rec(sim, station)
-        t_rel = rec.rows[-1]["t_rel"]
-        if t_rel is not None and t_rel >= 6.0 and not reset:
-            reset["t"] = sim.t
-            sim.endpoints[0]._ms = lambda t: round((t - reset["t"]) * 1000.0) & 0xFFFFFFFF
+    def restart_clock(sim):
+        sim.endpoints[0]._ms = lambda t: round((t - rec.acted) * 1000.0) & 0xFFFFFFFF
 
     with caplog.at_level("INFO", logger="gcs.manager"):
-        result = fly_offline(short(seconds=15.0), on_frame=on_frame)
+        result = fly_offline(short(seconds=15.0), on_frame=rec.once_at(6.0, restart_clock))
     assert result.summary["phase"] == "done" and result.summary["cycle_errors"] == 0
     assert "leader's time went back" in caplog.text
     after = rec.between(6.5, 14.5)
@@ -324,17 +333,12 @@ def test_a_leader_taken_out_of_guided_makes_the_followers_hold(caplog):
     state no longer follows the GCS's script, so the followers hold as soon as its next
     HEARTBEAT (1 Hz) shows the mode."""
     rec = Recorder()
-    switched = {}
 
-    def on_frame(sim, station):
-        rec(sim, station)
-        t_rel = rec.rows[-1]["t_rel"]
-        if t_rel is not None and t_rel >= 6.0 and not switched:
-            switched["t"] = t_rel
-            sim.autopilots[0].set_mode(sim.t, HOLD["ardupilot"])
+    def to_hold(sim):
+        sim.autopilots[0].set_mode(sim.t, HOLD["ardupilot"])
 
     with caplog.at_level("INFO", logger="gcs.manager"):
-        fly_offline(short(seconds=12.0), on_frame=on_frame)
+        fly_offline(short(seconds=12.0), on_frame=rec.once_at(6.0, to_hold))
     assert "leader is out of its guided mode: followers hold" in caplog.text
     for row in rec.between(7.1, 9.0):
         for sp in row["setpoint_vel"][1:]:
