@@ -320,7 +320,8 @@ def _course(t: np.ndarray, lvel: np.ndarray, leader: Track, mission: Mission) ->
 
     The direction of its velocity averaged over COURSE_WINDOW, centred; trusted
     above ``course_trust_speed`` and frozen below ``course_freeze_speed``
-    (hysteresis; before it is first trusted, its heading); smoothed with time
+    (hysteresis; before it is first trusted, its heading); smoothed, from the first
+    trusted sample on (as the GCS's law, gcs/formation.py), with time
     constant ``course_tau`` / w, where w = ((v − freeze)/(trust − freeze))² below the
     trust speed (1 above), forwards and then backwards in time, so a steady turn
     is not delayed.
@@ -346,7 +347,7 @@ def _course(t: np.ndarray, lvel: np.ndarray, leader: Track, mission: Mission) ->
         now = speed[k] >= p.course_freeze_speed if was else speed[k] > p.course_trust_speed
         if now:
             turn = _wrap(measured[k] - psi)
-            psi += turn * gain[k] if was else turn
+            psi += turn * gain[k]
         forward[k] = psi
         trusted[k] = was = now
     course = forward.copy()

@@ -236,7 +236,7 @@ def _update_course(
     course, rate, rate_acc = st.course, st.course_rate, st.course_accel
     if trusted:
         turn = wrap(math.atan2(v[1], v[0]) - st.course)
-        if st.course_trusted and dt > 0:
+        if dt > 0:  # the first trusted sample too: a noisy direction must not jump the slots
             weight = course_weight(p, speed)
             # the plan's course rate is known; an estimated one is trusted as the course is
             ahead = (plan_rate if plan_rate is not None else st.course_rate * weight) * dt

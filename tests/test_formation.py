@@ -426,6 +426,26 @@ def test_the_formation_frame_turns_no_faster_than_its_limit():
     assert abs(cmd.course_rate) < 0.05  # and stopped turning
 
 
+def test_the_first_trusted_direction_is_filtered_not_jumped_to():
+    """A leader's velocity direction when it first reaches the trust speed is as noisy as
+    any (PX4 SIH's EKF: 0.3 m/s at 1 m/s): the frame turns towards it over ``course_tau``
+    like towards any later sample, not at once (which swung 3 m slots by 0.4 m)."""
+    p = replace(P, course_tau=0.3, course_max_rate=10.0)  # the rate limit out of the way
+    lp = np.array([0.0, 0.0, -3.0])
+    state = LawState()
+    t = 0.0
+    _, state = law.step(p, state, Leader(t, lp, np.zeros(3), 0.0), followers(on_slots(lp, 0.0)))
+    lv = 1.5 * np.array([math.cos(0.3), math.sin(0.3), 0.0])
+    while not state.course_trusted:
+        t += 0.02
+        cmd, state = law.step(p, state, Leader(t, lp, lv, 0.0), followers(on_slots(lp, 0.0)))
+    assert cmd.course == pytest.approx(0.3 * 0.02 / (0.3 + 0.02))
+    for _ in range(100):
+        t += 0.02
+        cmd, state = law.step(p, state, Leader(t, lp, lv, 0.0), followers(on_slots(lp, 0.0)))
+    assert cmd.course == pytest.approx(0.3, abs=0.01)  # the rate estimate overshoots a little
+
+
 def test_the_course_filter_follows_a_turn_without_lag_and_smooths_a_noisy_velocity():
     """A leader in a steady right turn whose reported velocity direction is noisy (an EKF's,
     sample by sample): with the plan's course rate fed in, the course is the true one on
