@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from flights.fly import environment_of, fly, vehicle_args
+from flights.fly import fly, vehicle_args, wind_of
 from flights.run import ROOT, complete_run_folder, print_table
 from mission.loader import load_mission
 
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.duration is not None:
         gcs_args += ["--duration", str(args.duration)]
     status = fly(os.path.abspath(args.mission), vehicles=args.vehicles, speedup=args.speedup,
-                 flavour=args.flavour, environment=environment_of(args), gcs_args=gcs_args,
+                 flavour=args.flavour, wind=wind_of(args, mission), gcs_args=gcs_args,
                  logs=run)  # fmt: skip
     summary_path = run / "summary.json"
     if not summary_path.exists():

@@ -20,8 +20,10 @@ workplace's ``/work/shared``); they are never copied into the project.
 Instance numbers fix the ports a stack binds. Inside a private network
 namespace (flights/netns.py) nothing else is there; outside one, instance
 numbers are chosen whose ports (and PX4 lock files, which live in ``/tmp``
-whatever the namespace) are free. ``Environment`` carries the disturbances
-a stack can simulate (ArduPilot's SIM_WIND_*; PX4 SIH has no wind model).
+whatever the namespace) are free. The wind is the mission's
+``environment.wind`` unless the command line overrides it: our simulator flies
+it (with the rest of the environment block), ArduCopter SITL gets it as
+SIM_WIND_* (``arducopter_wind``), PX4 SIH has no wind model (a warning says so).
 """
 
 from __future__ import annotations
@@ -35,13 +37,12 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from mission import geo
-from mission.model import DEFAULT_REFERENCE, Mission, Vehicle
+from mission.model import DEFAULT_REFERENCE, Mission, Vehicle, Wind
 
 ROOT = Path(__file__).resolve().parent.parent
 KINDS = ("sim", "arducopter-sitl", "px4-sih")
@@ -60,32 +61,20 @@ class StackNotFound(FileNotFoundError):
     """A real flight stack's binary is not on this machine."""
 
 
-@dataclass(frozen=True)
-class Environment:
-    """Disturbances for the simulated world: wind (ArduPilot SITL only).
-
-    ``wind_speed`` m/s blowing from ``wind_direction`` degrees, with
-    ``turbulence`` (ArduPilot's SIM_WIND_TURB, m/s) and the same wind at every
-    height (SIM_WIND_T 1: the default profile gives almost none near the ground).
-    """
-
-    wind_speed: float = 0.0
-    wind_direction: float = 0.0
-    turbulence: float = 0.0
-
-    @property
-    def calm(self) -> bool:
-        return self == Environment()
-
-    def arducopter_params(self) -> dict[str, float]:
-        if self.calm:
-            return {}
-        return {
-            "SIM_WIND_SPD": self.wind_speed,
-            "SIM_WIND_DIR": self.wind_direction,
-            "SIM_WIND_TURB": self.turbulence,
-            "SIM_WIND_T": 1,
-        }
+def arducopter_wind(wind: Wind) -> dict[str, float]:
+    """ArduCopter SITL's parameters for ``wind`` (none in still air): its speed, where it
+    blows from (degrees), its gusts as SIM_WIND_TURB (ArduPilot scales that to the
+    turbulence's standard deviation; it is filtered noise, not Dryden's slow gusts), and
+    the same wind at every height (SIM_WIND_T 1: the default profile gives almost none
+    near the ground)."""
+    if wind.speed == 0.0 and wind.gusts == 0.0:
+        return {}
+    return {
+        "SIM_WIND_SPD": wind.speed,
+        "SIM_WIND_DIR": float(np.degrees(wind.direction)),
+        "SIM_WIND_TURB": wind.gusts,
+        "SIM_WIND_T": 1,
+    }
 
 
 def _shared_candidates(env: str, *rel: str) -> list[Path]:
@@ -179,7 +168,7 @@ class Fleet:
         *,
         speedup: float = 1.0,
         workdir: str | Path,
-        environment: Environment | None = None,
+        wind: Wind | None = None,
         private_network: bool = False,
         signing_key: Path | None = None,
     ) -> None:
@@ -189,7 +178,9 @@ class Fleet:
         self.mission_path = str(mission_path)
         self.speedup = speedup
         self.workdir = Path(workdir)
-        self.environment = environment or Environment()
+        #: the command line's wind (None: the mission's), and the wind to fly
+        self.wind_override = wind
+        self.wind = wind if wind is not None else mission.environment.wind
         self.private_network = private_network
         self.procs: list[subprocess.Popen] = []
 
@@ -251,6 +242,10 @@ class SimFleet(Fleet):
             args += ["--flavour", self.flavour]
         if self.signing_key is not None:
             args += ["--signing-key", str(self.signing_key)]
+        if self.wind_override is not None:
+            w = self.wind_override
+            args += ["--wind", f"{w.speed:g}", "--wind-dir", f"{np.degrees(w.direction):g}",
+                     "--gusts", f"{w.gusts:g}"]  # fmt: skip
         path = os.pathsep.join(filter(None, (str(ROOT), os.environ.get("PYTHONPATH"))))
         env = dict(os.environ, PYTHONPATH=path)
         self._spawn(args, ROOT, self.workdir / "vehicles.log", env)
@@ -265,7 +260,7 @@ class ArduCopterFleet(Fleet):
         defaults = binary.parent / "copter.parm"
         port = 14550 if self.private_network else free_udp_port()
         instances = self._instances(len(self.mission.vehicles))
-        extra = self.environment.arducopter_params()
+        extra = arducopter_wind(self.wind)
         for v, instance in zip(self.mission.vehicles, instances, strict=True):
             cwd = self.workdir / v.name
             cwd.mkdir(parents=True, exist_ok=True)
@@ -303,6 +298,8 @@ class Px4Fleet(Fleet):
 
     def start(self) -> list[str]:
         binary = find_px4()
+        if self.wind.speed > 0.0 or self.wind.gusts > 0.0:
+            print("fly: PX4 SIH has no wind model: the wind is not flown", file=sys.stderr)
         etc = binary.parent.parent / "etc"
         bindir = self._module_links(binary)
         instances = self._instances(len(self.mission.vehicles))

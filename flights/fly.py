@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import os
 import shutil
 import signal
@@ -30,13 +31,15 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from flights import netns
-from flights.fleets import KINDS, ROOT, Environment, StackNotFound, die_with_parent, make_fleet
+from flights.fleets import KINDS, ROOT, StackNotFound, die_with_parent, make_fleet
 from gcs.signing import install as install_key
 from mission import wire
 from mission.loader import MissionError, load_mission
+from mission.model import Mission, Wind
 
 #: Seconds to wait for the GCS to exit after SIGINT before it is killed.
 STOP_GRACE = 10.0
@@ -72,7 +75,7 @@ def fly(
     vehicles: str = "sim",
     speedup: float = 1.0,
     flavour: str | None = None,
-    environment: Environment | None = None,
+    wind: Wind | None = None,
     gcs_args: list[str] | None = None,
     logs: Path | None = None,
     private_network: bool | None = None,
@@ -87,7 +90,7 @@ def fly(
     this process. ``signing_key`` (a key file, mission.wire.signing_key) signs the
     flight: our simulator gets it on its command line, each ArduCopter SITL instance
     over SETUP_SIGNING on its first serial port (a trusted link, gcs/signing.py)
-    before the GCS starts with it.
+    before the GCS starts with it. ``wind``: instead of the mission's (``wind_of``).
     """
     mission = load_mission(mission_path)
     if signing_key is not None and vehicles == "px4-sih":
@@ -102,7 +105,7 @@ def fly(
     workdir = logs if logs is not None else scratch
     fleet = make_fleet(
         vehicles, mission, mission_path, speedup=speedup, workdir=workdir, flavour=flavour,
-        environment=environment, private_network=private_network,
+        wind=wind, private_network=private_network,
         signing_key=signing_key if vehicles == "sim" else None,
     )  # fmt: skip
     stopping = False
@@ -154,26 +157,27 @@ def vehicle_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--flavour", choices=["ardupilot", "px4"],
                    help="with --vehicles sim: override the mission's flavours")  # fmt: skip
-    p.add_argument(
-        "--wind",
-        type=float,
-        default=0.0,
-        metavar="M/S",
-        help="wind speed (ArduCopter SITL's SIM_WIND_SPD; PX4 SIH has no wind)",
-    )
-    p.add_argument(
-        "--wind-dir",
-        type=float,
-        default=0.0,
-        metavar="DEG",
-        help="where the wind blows from, degrees",
-    )
-    p.add_argument("--turbulence", type=float, default=0.0, metavar="M/S",
-                   help="wind turbulence (SIM_WIND_TURB)")  # fmt: skip
+    p.add_argument("--wind", type=float, metavar="M/S",
+                   help="wind speed, instead of the mission's environment.wind (our simulator; "
+                        "ArduCopter SITL's SIM_WIND_SPD; PX4 SIH has no wind)")  # fmt: skip
+    p.add_argument("--wind-dir", type=float, metavar="DEG",
+                   help="where the wind blows from, degrees")  # fmt: skip
+    p.add_argument("--turbulence", type=float, metavar="M/S",
+                   help="gusts, standard deviation (our simulator: Dryden; ArduCopter SITL: "
+                        "SIM_WIND_TURB)")  # fmt: skip
 
 
-def environment_of(args: argparse.Namespace) -> Environment:
-    return Environment(args.wind, args.wind_dir, args.turbulence)
+def wind_of(args: argparse.Namespace, mission: Mission) -> Wind | None:
+    """The mission's wind with what the command line gives instead (None: nothing given)."""
+    if args.wind is None and args.wind_dir is None and args.turbulence is None:
+        return None
+    w = mission.environment.wind
+    return replace(
+        w,
+        speed=w.speed if args.wind is None else args.wind,
+        direction=w.direction if args.wind_dir is None else math.radians(args.wind_dir),
+        gusts=w.gusts if args.turbulence is None else args.turbulence,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -204,9 +208,10 @@ def main(argv: list[str] | None = None) -> int:
         print("fly: --network private needs root", file=sys.stderr)
         return 2
     try:
+        wind = wind_of(args, load_mission(args.mission))
         return fly(
             os.path.abspath(args.mission), vehicles=args.vehicles, speedup=args.speedup,
-            flavour=args.flavour, environment=environment_of(args), gcs_args=extra,
+            flavour=args.flavour, wind=wind, gcs_args=extra,
             logs=Path(args.logs).absolute() if args.logs else None, private_network=private,
             signing_key=Path(args.signing_key).absolute() if args.signing_key else None,
         )  # fmt: skip

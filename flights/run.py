@@ -68,6 +68,7 @@ def fly_offline(
         mission.reference or DEFAULT_REFERENCE,
         options=options,
         epoch=OFFLINE_EPOCH,
+        environment=mission.environment,
     )
     station = GroundStation(mission, Recorder(tlog, clock.epoch) if tlog else None, csv)
     decoder = FrameDecoder()

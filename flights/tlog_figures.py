@@ -228,10 +228,9 @@ def figures(
     """
     leader_v = mission.leader_vehicle
     followers = list(mission.followers)
-    sysids = [v.sysid for v in mission.vehicles]
     log = read_tlog(
         path,
-        sysids,
+        [v.sysid for v in mission.vehicles],
         [v.sysid for v in followers],
         mission.gcs.sysid if gcs_sysid is None else gcs_sysid,
     )
@@ -245,27 +244,57 @@ def figures(
             raise TlogFiguresError(f"{path}: no GPS_GLOBAL_ORIGIN from {v.name} ({v.sysid})")
     ref = log.tracks[leader_v.sysid].origin
     start = log.formation_start
-    duration = mission.flight_duration
-    t = start + np.arange(0.0, duration, 1.0 / GRID_RATE)
+    t = start + np.arange(0.0, mission.flight_duration, 1.0 / GRID_RATE)
     common = {}
     vels = {}
     for v in mission.vehicles:
         tr = log.tracks[v.sysid]
         common[v.sysid] = _interp(t, tr, tr.pos) + _offset(ref, tr.origin)
         vels[v.sysid] = _interp(t, tr, tr.vel)
+    yaw = [y for (ty, y) in log.tracks[leader_v.sysid].yaw if ty <= t[0]]
+    out = track_figures(
+        t - start, common, vels, yaw[-1] if yaw else mission.leader.heading, mission,
+        tolerance=tolerance, hold=hold,
+    )  # fmt: skip
+    out["formation_start"] = start
+    out["max_sample_delay"] = max(tr.max_delay for tr in log.tracks.values())
+    out["origin_sources"] = {v.name: log.tracks[v.sysid].origin_source for v in mission.vehicles}
+    return out
+
+
+def track_figures(
+    rel: np.ndarray,
+    common: dict[int, np.ndarray],
+    vels: dict[int, np.ndarray],
+    heading: float,
+    mission: Mission,
+    *,
+    tolerance: float = TOLERANCE,
+    hold: float = HOLD,
+) -> dict:
+    """The formation figures of vehicles' tracks on a grid of GRID_RATE.
+
+    ``rel`` (T,) s into the formation phase; ``common[sysid]`` (T, 3) positions in
+    the common frame, NED m, and ``vels[sysid]`` (T, 3) velocities, NED m/s (NaN
+    where unknown); ``heading`` the leader's yaw as the phase starts, rad (its frame
+    until its course is trusted). Returns the keys of :func:`figures` but
+    ``max_sample_delay`` and ``origin_sources``.
+    """
+    leader_v = mission.leader_vehicle
+    followers = list(mission.followers)
+    sysids = [v.sysid for v in mission.vehicles]
     lpos, lvel = common[leader_v.sysid], vels[leader_v.sysid]
-    course = _course(t, lvel, log.tracks[leader_v.sysid], mission)
+    course = _course(len(rel), lvel, heading, mission)
     slots = np.array([v.slot for v in followers], dtype=float)
     c, s = np.cos(course), np.sin(course)
-    err = np.full((len(t), len(followers)), math.nan)
+    err = np.full((len(rel), len(followers)), math.nan)
     for i, v in enumerate(followers):
         f, r, d = slots[i]
         slot = np.stack([lpos[:, 0] + c * f - s * r, lpos[:, 1] + s * f + c * r,
                          lpos[:, 2] + d], axis=1)  # fmt: skip
         err[:, i] = np.linalg.norm(slot - common[v.sysid], axis=1)
-    rel = t - start
     formed = _time_to_form(rel, err, tolerance, hold)
-    after = rel >= formed if formed is not None else np.zeros(len(t), dtype=bool)
+    after = rel >= formed if formed is not None else np.zeros(len(rel), dtype=bool)
     names = [v.name for v in mission.vehicles]
     speeds = np.stack([np.hypot(vels[s_][:, 0], vels[s_][:, 1]) for s_ in sysids], axis=1)
     phases = []
@@ -298,7 +327,6 @@ def figures(
     i, j = np.unravel_index(int(np.argmin(dist[k])), (n, n))
     return {
         "time_to_form": formed,
-        "formation_start": start,
         "max_error_kept": _peak(err[after]),
         "phases": phases,
         "followers": {
@@ -310,12 +338,10 @@ def figures(
             "t": float(rel[k]),
             "between": [names[i], names[j]],
         },
-        "max_sample_delay": max(tr.max_delay for tr in log.tracks.values()),
-        "origin_sources": {v.name: log.tracks[v.sysid].origin_source for v in mission.vehicles},
     }
 
 
-def _course(t: np.ndarray, lvel: np.ndarray, leader: Track, mission: Mission) -> np.ndarray:
+def _course(count: int, lvel: np.ndarray, heading: float, mission: Mission) -> np.ndarray:
     """The leader's course on the grid, as the mission defines the formation's frame.
 
     The direction of its velocity averaged over COURSE_WINDOW, centred; trusted
@@ -337,13 +363,12 @@ def _course(t: np.ndarray, lvel: np.ndarray, leader: Track, mission: Mission) ->
     span = p.course_trust_speed - p.course_freeze_speed
     weight = np.clip((speed - p.course_freeze_speed) / span, 0.0, 1.0) ** 2
     step = weight / GRID_RATE
-    gain = np.ones(len(t)) if p.course_tau == 0 else step / (p.course_tau + step)
-    yaw = [y for (ty, y) in leader.yaw if ty <= t[0]]
-    psi = yaw[-1] if yaw else mission.leader.heading
-    forward = np.empty(len(t))
-    trusted = np.zeros(len(t), dtype=bool)
+    gain = np.ones(count) if p.course_tau == 0 else step / (p.course_tau + step)
+    psi = heading
+    forward = np.empty(count)
+    trusted = np.zeros(count, dtype=bool)
     was = False
-    for k in range(len(t)):
+    for k in range(count):
         now = speed[k] >= p.course_freeze_speed if was else speed[k] > p.course_trust_speed
         if now:
             turn = _wrap(measured[k] - psi)
@@ -351,7 +376,7 @@ def _course(t: np.ndarray, lvel: np.ndarray, leader: Track, mission: Mission) ->
         forward[k] = psi
         trusted[k] = was = now
     course = forward.copy()
-    for k in range(len(t) - 2, -1, -1):
+    for k in range(count - 2, -1, -1):
         if trusted[k] and trusted[k + 1]:
             course[k] = course[k + 1] + _wrap(forward[k] - course[k + 1]) * gain[k]
     return course

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gcs.drag import DragEstimate
+from gcs.position_filter import PositionFilter
 from mission import geo
 from mission.geo import Geodetic
 from mission.model import Mission, Vehicle
@@ -70,7 +71,8 @@ class VehicleState:
     custom_mode: int = 0
     system_status: int = 0
     landed_state: int = mavlink.MAV_LANDED_STATE_UNDEFINED
-    #: LOCAL_POSITION_NED: own frame, m and m/s; the vehicle's time_boot_ms in s.
+    #: LOCAL_POSITION_NED: own frame, m and m/s (the position smoothed when the mission
+    #: sets formation.position_filter); the vehicle's time_boot_ms in s.
     local_pos: np.ndarray | None = None
     local_vel: np.ndarray | None = None
     boot_time: float | None = None
@@ -96,6 +98,9 @@ class VehicleState:
     #: Its airframe's linear drag, estimated in flight from ATTITUDE and LOCAL_POSITION_NED
     #: (gcs/drag.py).
     drag: DragEstimate = field(default_factory=DragEstimate)
+    #: Its reported position smoothed with its velocity (off unless the mission's
+    #: ``formation.position_filter`` is set; gcs/position_filter.py).
+    position_filter: PositionFilter = field(default_factory=PositionFilter)
     origin: Geodetic | None = None
     #: Whether ``origin`` is the vehicle's own GPS_GLOBAL_ORIGIN (else from its home).
     origin_reported: bool = False
@@ -161,6 +166,7 @@ class Fleet:
             v.sysid: VehicleState(v) for v in mission.vehicles
         }
         for state in self.vehicles.values():
+            state.position_filter = PositionFilter(mission.formation.position_filter)
             if state.vehicle.origin is not None:
                 state.origin_offset = np.array(state.vehicle.origin, dtype=float)
         #: Messages from systems the mission does not name, by sysid.
@@ -224,6 +230,7 @@ class Fleet:
         boot = msg.time_boot_ms / 1000.0
         if s.boot_time is not None and boot < s.boot_time - REBOOT_JUMP:
             s.boot_time = s.clock_offset = None  # the vehicle rebooted
+            s.position_filter.reset()
         if s.boot_time is not None and boot <= s.boot_time:
             s.out_of_order += 1
             return True  # a duplicate or reordered sample: keep the newer one
@@ -244,6 +251,7 @@ class Fleet:
                 s.least_delay, s.least_since = lag, now
             rise = (CLOCK_DRIFT + s.clock_drift) * (boot - s.boot_time)
             s.clock_offset = max(min(s.clock_offset + rise, lag), lag - MAX_LATE)
+        pos = s.position_filter.update(boot, pos, vel)
         s.local_pos, s.local_vel, s.boot_time = pos, vel, boot
         s.position_at = now
         s.sample_at = boot + s.clock_offset

@@ -22,8 +22,11 @@ slot (forward, right) of follower i (DESIGN.md, "The formation law"):
    a (|e| = v τ + v²/2a), so a follower far from its slot arrives without
    overshooting (no effect close to the slot, where K_p |e| is below it),
    anti-windup (integration only within ``integrator_zone`` of the slot, none
-   while saturated, and a bound), integrator reset when a follower (re)joins,
-   non-finite input refused;
+   while the speed limit holds the command, and a bound), integrator reset when a
+   follower (re)joins, non-finite input refused; the acceleration limit only shapes
+   the command (noisy positions trip it cycle after cycle: it must not also drop the
+   acceleration feedforward and the integral, which let the followers slide outwards
+   in a turn);
 6. the course is trusted above ``course_trust_speed`` and frozen below
    ``course_freeze_speed`` (hysteresis); at start it is the leader's yaw; the
    formation's frame follows it at most ``course_max_rate`` (a hand-flown
@@ -141,7 +144,8 @@ class Command:
     without fresh telemetry are zero and ``valid`` is False for them.
     ``yaw`` (M,) rad, NaN for "hold your yaw". ``slot_pos`` (M, 3) are the
     expected positions p_i* (common frame NED) and ``error`` (M, 2) the
-    leader-frame errors e_i (forward, right), m.
+    leader-frame errors e_i (forward, right), m. ``saturated`` (M,): the speed limit
+    holds the command back (it then carries no acceleration feedforward).
     """
 
     vel: np.ndarray
@@ -367,8 +371,7 @@ def step(
         limit = p.max_accel * dt
         fast = step_norm > limit
         cmd[fast] = last_cmd[fast] + change[fast] * (limit / step_norm[fast])[:, None]
-        over |= fast
-    # anti-windup: no integration while the command is saturated
+    # anti-windup: no integration while the speed limit holds the command
     integral = np.where((over | ~fresh)[:, None], integral, trial)
 
     vz = p.vertical_kp * (aim[:, 2] - pos[:, 2] - vel[:, 2] * tau) + lv[2]

@@ -35,18 +35,22 @@ from mission.model import (
     END_ACTIONS,
     FLAVOURS,
     FRAMES,
+    GUST_FIELDS,
     LOSS_ACTIONS,
     ROLES,
     SEGMENT_KINDS,
     YAW_MODES,
+    Environment,
     Formation,
     Gains,
     Gcs,
     Leader,
     Mission,
+    Noise,
     Segment,
     Vec3,
     Vehicle,
+    Wind,
 )
 from mission.profile import LeaderProfile, ProfileError, slot_demands
 
@@ -65,7 +69,7 @@ FILE_KEY = "(file)"
 
 _TOP_KEYS = (
     "name", "description", "reference", "duration", "end_action",
-    "vehicles", "formation", "leader", "gcs",
+    "vehicles", "formation", "leader", "gcs", "environment",
 )  # fmt: skip
 _REFERENCE_KEYS = ("lat", "lon", "alt")
 _VEHICLE_KEYS = (
@@ -74,7 +78,7 @@ _VEHICLE_KEYS = (
 _FORMATION_KEYS = (
     "gains", "max_speed", "max_accel", "approach_accel", "response_time", "max_climb",
     "integrator_limit", "integrator_zone", "course", "course_rate_window", "course_tau",
-    "estimate_tau", "accel_feedforward", "lead_time", "yaw", "min_spacing",
+    "estimate_tau", "accel_feedforward", "lead_time", "yaw", "min_spacing", "position_filter",
 )  # fmt: skip
 _GAINS_KEYS = ("forward", "lateral", "vertical")
 _PI_KEYS = ("kp", "ki")
@@ -86,6 +90,9 @@ _SEGMENT_KEYS = {
     "accelerate": ("type", "duration", "forward", "right", "label"),
     "turn": ("type", "duration", "rate", "radius", "direction", "ramp", "label"),
 }
+_ENVIRONMENT_KEYS = ("wind", "noise", "latency", "loss", "seed")
+_WIND_KEYS = ("speed", "from", "gusts", "gust_length", "gust_field")
+_NOISE_KEYS = ("position", "velocity", "correlation")
 _GCS_KEYS = (
     "links", "sysid", "rate", "telemetry_rate", "stale_timeout", "leader_coast",
     "connect_timeout", "prepare_timeout", "setpoint_loss",
@@ -514,6 +521,7 @@ def parse_mission(data: object, path: str | os.PathLike[str] | None = None) -> M
         top, None if errs.failed("formation.max_speed") else formation.max_speed
     )
     gcs = _gcs(top)
+    environment = _environment(top)
 
     # Cross-checks between sections.
     if not errs.failed("gcs.sysid"):
@@ -549,6 +557,7 @@ def parse_mission(data: object, path: str | os.PathLike[str] | None = None) -> M
         reference=reference,
         duration=duration,
         end_action=end_action,
+        environment=environment,
         description=description,
     )
 
@@ -628,6 +637,7 @@ def _formation(top: _Map) -> Formation:
         ),
         yaw=m.read("yaw", _choice(YAW_MODES), d.yaw),
         min_spacing=m.read("min_spacing", _num(gt=0, unit="m"), d.min_spacing),
+        position_filter=m.read("position_filter", _num(ge=0, le=2, unit="s"), d.position_filter),
     )
 
 
@@ -978,6 +988,39 @@ def _check_speed(errs: _Errors, key: str, speed: float, max_speed: float | None)
         f"{_fmt(max_speed)} m/s: the followers could not keep up",
     )
     return False
+
+
+def _environment(top: _Map) -> Environment:
+    d = Environment()
+    m = top.sub("environment", _ENVIRONMENT_KEYS)
+    if m is None:
+        return d
+    wind, noise = d.wind, d.noise
+    w = m.sub("wind", _WIND_KEYS)
+    if w is not None:
+        wind = Wind(
+            speed=w.read("speed", _num(ge=0, le=20, unit="m/s"), wind.speed),
+            direction=math.radians(
+                w.read("from", _num(ge=0, lt=360, unit="deg"), math.degrees(wind.direction))
+            ),
+            gusts=w.read("gusts", _num(ge=0, le=10, unit="m/s"), wind.gusts),
+            gust_length=w.read("gust_length", _num(gt=0, unit="m"), wind.gust_length),
+            gust_field=w.read("gust_field", _choice(GUST_FIELDS), wind.gust_field),
+        )
+    n = m.sub("noise", _NOISE_KEYS)
+    if n is not None:
+        noise = Noise(
+            position=n.read("position", _num(ge=0, le=10, unit="m"), noise.position),
+            velocity=n.read("velocity", _num(ge=0, le=10, unit="m/s"), noise.velocity),
+            correlation=n.read("correlation", _num(ge=0, unit="s"), noise.correlation),
+        )
+    return Environment(
+        wind=wind,
+        noise=noise,
+        latency=m.read("latency", _num(ge=0, le=5, unit="s"), d.latency),
+        loss=m.read("loss", _num(ge=0, lt=1, unit="(0..1, a fraction)"), d.loss),
+        seed=m.read("seed", _int(0, 2**32 - 1), d.seed),
+    )
 
 
 def _gcs(top: _Map) -> Gcs:

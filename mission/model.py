@@ -31,6 +31,7 @@ SEGMENT_KINDS = ("hold", "constant", "accelerate", "turn")
 END_ACTIONS = ("hold", "land")
 LOSS_ACTIONS = ("hold", "land")
 YAW_MODES = ("hold", "course")
+GUST_FIELDS = ("frozen", "per_vehicle")
 
 #: Default geodetic reference when a mission gives none: ArduPilot SITL's
 #: default home (CMAC, Canberra), so simulated vehicles sit where SITL's do.
@@ -130,6 +131,10 @@ class Formation:
     yaw: str = "hold"
     #: Minimum allowed distance between two slots (and the leader), m.
     min_spacing: float = 1.0
+    #: Smooth each vehicle's reported position with its reported velocity over this
+    #: time constant before the law uses it (gcs/position_filter.py), s; 0: off (a real
+    #: autopilot's EKF output is smooth; for white telemetry noise).
+    position_filter: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -204,6 +209,66 @@ class Gcs:
 
 
 @dataclass(frozen=True)
+class Wind:
+    """The air's motion the simulator flies its vehicles in (vehicle_sim/environment.py)."""
+
+    #: Steady wind speed, m/s (horizontal).
+    speed: float = 0.0
+    #: Where it blows from, rad clockwise from north (0: a north wind, blowing south).
+    direction: float = 0.0
+    #: Turbulence: standard deviation of the horizontal gust velocity, m/s (Dryden; the
+    #: vertical one is half of it).
+    gusts: float = 0.0
+    #: Turbulence length scale, m: horizontal gusts change over this many metres of air
+    #: carried past (MIL-F-8785C low altitude at 3 m: 23 m).
+    gust_length: float = 23.0
+    #: "frozen": one gust field carried downwind (vehicles side by side meet the same
+    #: gusts); "per_vehicle": independent gusts at every vehicle.
+    gust_field: str = "frozen"
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Errors the simulated vehicles' telemetry reports with (not what they fly on)."""
+
+    #: Position error, standard deviation per axis, m.
+    position: float = 0.0
+    #: Velocity error, standard deviation per axis, m/s.
+    velocity: float = 0.0
+    #: Correlation time of the errors, s (first-order Gauss-Markov); 0: white.
+    correlation: float = 0.0
+
+
+@dataclass(frozen=True)
+class Environment:
+    """Disturbances the simulator applies: wind, telemetry noise, latency and loss.
+
+    Deterministic per ``seed``: the same mission flies the same gusts, noise and losses.
+    The GCS never reads this; real stacks have their own (SIM_WIND_*, SIH).
+    """
+
+    wind: Wind = field(default_factory=Wind)
+    noise: Noise = field(default_factory=Noise)
+    #: Telemetry latency: a vehicle's datagrams reach the link this late, s.
+    latency: float = 0.0
+    #: Fraction of datagrams lost, each way (0..1).
+    loss: float = 0.0
+    seed: int = 0
+
+    @property
+    def calm(self) -> bool:
+        """Whether nothing is disturbed (the simulator then skips it all)."""
+        return (
+            self.wind.speed == 0.0
+            and self.wind.gusts == 0.0
+            and self.noise.position == 0.0
+            and self.noise.velocity == 0.0
+            and self.latency == 0.0
+            and self.loss == 0.0
+        )
+
+
+@dataclass(frozen=True)
 class Mission:
     """A validated mission file."""
 
@@ -219,6 +284,8 @@ class Mission:
     duration: float | None = None
     #: What the vehicles do when the formation phase ends.
     end_action: str = "hold"
+    #: Wind, noise, latency and loss in the simulator.
+    environment: Environment = field(default_factory=Environment)
     description: str = ""
 
     @property

@@ -426,6 +426,34 @@ def test_the_formation_frame_turns_no_faster_than_its_limit():
     assert abs(cmd.course_rate) < 0.05  # and stopped turning
 
 
+def test_a_command_held_back_only_by_the_acceleration_limit_keeps_its_feedforward():
+    """Noisy positions (0.1 m, sample to sample) make K_p e jump by more than max_accel
+    allows in a cycle. That limit shapes the command; it must not also drop the slot's
+    acceleration feedforward or stop the integrator (it did: in a turn the followers then
+    slid 0.3 m outwards). Only a speed-saturated command is "saturated"."""
+    rng = np.random.default_rng(5)
+    speed, omega = 2.5, math.radians(12)
+    state = LawState()
+    limited = 0
+    for k in range(200):
+        t = 0.05 * k
+        psi = omega * t
+        lv = speed * np.array([math.cos(psi), math.sin(psi), 0.0])
+        lp = np.array([0.0, 0.0, -3.0])
+        plan = law.LeaderPlan(lv, np.zeros(3), omega, 0.0)
+        pos = on_slots(lp, psi) + rng.normal(0.0, 0.1, (4, 3))
+        before = None if state.last_cmd is None else state.last_cmd.copy()
+        cmd, state = law.step(P, state, Leader(t, lp, lv, 0.0), followers(pos), plan)
+        if before is not None:
+            step = np.linalg.norm(cmd.vel[:, :2] - before, axis=1)
+            limited += int(np.sum(step >= P.max_accel * 0.05 - 1e-9))
+        if k > 0:
+            assert not cmd.saturated.any()
+            centripetal = -(omega**2) * (SLOTS[:, :2] @ law.rotation(psi).T)
+            assert np.allclose(cmd.acc[:, :2], centripetal, atol=1e-9)
+    assert limited > 50  # the limit did act
+
+
 def test_the_first_trusted_direction_is_filtered_not_jumped_to():
     """A leader's velocity direction when it first reaches the trust speed is as noisy as
     any (PX4 SIH's EKF: 0.3 m/s at 1 m/s): the frame turns towards it over ``course_tau``

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from mission.geo import Geodetic
 from mission.loader import FILE_KEY, MissionError, load_mission, parse_mission
-from mission.model import Formation, Gains, Gcs, Mission, Segment
+from mission.model import Environment, Formation, Gains, Gcs, Mission, Noise, Segment, Wind
 
 MISSION_DIR = Path(__file__).resolve().parent.parent / "mission"
 MISSION_FILES = sorted(MISSION_DIR.glob("*.yaml"))
@@ -288,6 +288,20 @@ def test_every_key_given(tmp_path: Path) -> None:
             "lead_time": 0.2,
             "yaw": "course",
             "min_spacing": 1.2,
+            "position_filter": 0.6,
+        },
+        environment={
+            "wind": {
+                "speed": 3,
+                "from": 270,
+                "gusts": 0.6,
+                "gust_length": 40,
+                "gust_field": "per_vehicle",
+            },
+            "noise": {"position": 0.1, "velocity": 0.05, "correlation": 2},
+            "latency": 0.05,
+            "loss": 0.02,
+            "seed": 7,
         },
         gcs={
             "links": ["udp:0.0.0.0:14550", "/dev/ttyUSB0"],
@@ -327,7 +341,23 @@ def test_every_key_given(tmp_path: Path) -> None:
         lead_time=0.2,
         yaw="course",
         min_spacing=1.2,
+        position_filter=0.6,
     )
+    assert m.environment == Environment(
+        wind=Wind(
+            speed=3.0,
+            direction=math.radians(270),
+            gusts=0.6,
+            gust_length=40.0,
+            gust_field="per_vehicle",
+        ),
+        noise=Noise(position=0.1, velocity=0.05, correlation=2.0),
+        latency=0.05,
+        loss=0.02,
+        seed=7,
+    )
+    assert not m.environment.calm
+    assert Environment(seed=3).calm
     assert m.gcs == Gcs(
         links=("udpin:0.0.0.0:14550", "/dev/ttyUSB0:57600"),  # canonical forms
         sysid=250,
@@ -500,6 +530,9 @@ def test_deeply_nested_yaml(tmp_path: Path) -> None:
         ("leader.speed", "leader.speed", "allowed keys: mode, heading, segments"),
         ("leader.segments.0.rate", "leader.segments[0].rate", "for a constant segment"),
         ("gcs.port", "gcs.port", "allowed keys: links, sysid, rate, telemetry_rate"),
+        ("environment.gusts", "environment.gusts", "allowed keys: wind, noise, latency"),
+        ("environment.wind.dir", "environment.wind.dir", "allowed keys: speed, from, gusts"),
+        ("environment.noise.gps", "environment.noise.gps", "position, velocity, correlation"),
     ],
 )
 def test_unknown_key(tmp_path: Path, dotted: str, key: str, allowed: str) -> None:
@@ -652,6 +685,17 @@ def test_yaml_booleans_are_not_numbers(tmp_path: Path) -> None:
         ("formation.course_rate_window", -1, "formation.course_rate_window", ">= 0 and <= 3"),
         ("formation.course_tau", 6, "formation.course_tau", ">= 0 and <= 5"),
         ("formation.min_spacing", 0, "formation.min_spacing", "> 0"),
+        ("formation.position_filter", 3, "formation.position_filter", ">= 0 and <= 2"),
+        ("environment.wind", {"speed": -1}, "environment.wind.speed", ">= 0 and <= 20"),
+        ("environment.wind", {"from": 360}, "environment.wind.from", ">= 0 and < 360"),
+        ("environment.wind", {"gusts": 11}, "environment.wind.gusts", ">= 0 and <= 10"),
+        ("environment.wind", {"gust_length": 0}, "environment.wind.gust_length", "> 0"),
+        ("environment.noise", {"position": -0.1}, "environment.noise.position", ">= 0"),
+        ("environment.noise", {"velocity": 11}, "environment.noise.velocity", "<= 10"),
+        ("environment.noise", {"correlation": -1}, "environment.noise.correlation", ">= 0"),
+        ("environment.latency", 6, "environment.latency", ">= 0 and <= 5"),
+        ("environment.loss", 1, "environment.loss", ">= 0 and < 1"),
+        ("environment.seed", -1, "environment.seed", "0..4294967295"),
         ("gcs.rate", 0, "gcs.rate", "> 0 and <= 100"),
         ("gcs.rate", 101, "gcs.rate", "> 0 and <= 100"),
         ("gcs.telemetry_rate", 0, "gcs.telemetry_rate", "> 0 and <= 100"),
@@ -697,6 +741,12 @@ def test_stale_timeout_shorter_than_telemetry(tmp_path: Path) -> None:
         ("formation.yaw", "free", "formation.yaw", "hold, course"),
         ("leader.mode", "manual", "leader.mode", "scripted, external"),
         ("gcs.setpoint_loss", "rtl", "gcs.setpoint_loss", "hold, land"),
+        (
+            "environment.wind.gust_field",
+            "shared",
+            "environment.wind.gust_field",
+            "frozen, per_vehicle",
+        ),
     ],
 )
 def test_not_an_allowed_value(

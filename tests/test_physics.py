@@ -13,17 +13,17 @@ from vehicle_sim.physics import QuadParams, allocation_matrix
 P = QuadParams()
 
 
-def run(state, throttle, frames=("x",), steps=1000, dt=0.001):
+def run(state, throttle, frames=("x",), steps=1000, dt=0.001, drag=None, wind=None):
     """Integrate with constant throttle; returns the final state and landed flags."""
     state = np.array(state, dtype=float)
     n = state.shape[0]
     alloc = np.stack([allocation_matrix(P, f) for f in frames] * (n // len(frames)))
     landed = np.zeros(n, dtype=np.bool_)
     thr = np.broadcast_to(np.asarray(throttle, dtype=float), (n, 4)).copy()
+    drag = physics.airframe_drag(n, P) if drag is None else np.full(n, drag)
+    wind = np.zeros((n, 3)) if wind is None else np.tile(wind, (n, 1)).astype(float)
     for _ in range(steps):
-        physics.rk4_step(
-            state, thr, alloc, P.as_array(), physics.airframe_drag(len(state), P), dt, landed
-        )
+        physics.rk4_step(state, thr, alloc, P.as_array(), drag, wind, dt, landed)
     return state, landed
 
 
@@ -84,6 +84,16 @@ def test_horizontal_drag_decays_exponentially():
     s0[0, 3] = 10.0
     s, _ = run(s0, P.hover_throttle, steps=3000)
     assert s[0, 3] == pytest.approx(10.0 * math.exp(-P.k_drag * 3.0), rel=1e-9)
+
+
+def test_drag_acts_on_the_velocity_through_the_air():
+    """In a steady wind w a level vehicle at hover thrust is carried towards w's velocity,
+    v(t) = w (1 − e^(−k t)) horizontally (a draggy airframe: k = 0.15 /s)."""
+    s0 = airborne(z=-100.0, omega=P.hover_omega)
+    s, _ = run(s0, P.hover_throttle, steps=4000, drag=0.15, wind=(3.0, -2.0, 0.0))
+    gain = 1.0 - math.exp(-0.15 * 4.0)
+    assert s[0, 3] == pytest.approx(3.0 * gain, rel=1e-9)
+    assert s[0, 4] == pytest.approx(-2.0 * gain, rel=1e-9)
 
 
 def test_motor_lag_is_first_order_with_tm():
@@ -176,8 +186,9 @@ def test_batch_equals_one_at_a_time(n, seed):
     landed = np.zeros(n, dtype=np.bool_)
     for _ in range(200):
         physics.rk4_step(
-            batch, thr, alloc, P.as_array(), physics.airframe_drag(len(batch), P), 0.001, landed
-        )
+            batch, thr, alloc, P.as_array(), physics.airframe_drag(len(batch), P),
+            np.zeros((n, 3)), 0.001, landed,
+        )  # fmt: skip
     for i in range(n):
         one = s0[i : i + 1].copy()
         for _ in range(200):
@@ -187,6 +198,7 @@ def test_batch_equals_one_at_a_time(n, seed):
                 alloc[i : i + 1],
                 P.as_array(),
                 physics.airframe_drag(1, P),
+                np.zeros((1, 3)),
                 0.001,
                 landed[:1],
             )

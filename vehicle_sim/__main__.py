@@ -34,13 +34,16 @@ if __name__ == "__main__":  # before the heavy imports below, which take a while
 
 import argparse  # noqa: E402
 import asyncio  # noqa: E402
+import math  # noqa: E402
 import time  # noqa: E402
+from dataclasses import replace  # noqa: E402
 
 from mission.connection import ConnectionStringError, parse_connection  # noqa: E402
-from mission.model import DEFAULT_REFERENCE  # noqa: E402
+from mission.model import DEFAULT_REFERENCE, Environment  # noqa: E402
 from mission.wire import SigningKeyError, signing_key  # noqa: E402
 from vehicle_sim.autopilot import Options  # noqa: E402
 from vehicle_sim.endpoint import VehicleSocket  # noqa: E402
+from vehicle_sim.environment import describe  # noqa: E402
 from vehicle_sim.simulator import Simulator, line_specs, mission_specs  # noqa: E402
 
 
@@ -104,6 +107,12 @@ def parser() -> argparse.ArgumentParser:
         help="with --mission: simulate only these vehicles (comma-separated sysids), e.g. "
         "the followers of a leader that is real or replayed",
     )
+    p.add_argument("--wind", type=float, metavar="M/S",
+                   help="steady wind speed, instead of the mission's environment.wind")  # fmt: skip
+    p.add_argument("--wind-dir", type=float, metavar="DEG",
+                   help="where the wind blows from, degrees clockwise from north")  # fmt: skip
+    p.add_argument("--gusts", type=float, metavar="M/S",
+                   help="Dryden gusts, standard deviation (environment.py)")  # fmt: skip
     p.add_argument(
         "--estimate-delay",
         type=float,
@@ -148,6 +157,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vehicle_sim: --signing-key: {err}", file=sys.stderr)
         return 2
     reference = DEFAULT_REFERENCE
+    environment = None
     if args.mission:
         from mission.loader import MissionError, load_mission
 
@@ -174,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
             specs = [s for s in specs if s.sysid in wanted]
         reference = mission.reference or DEFAULT_REFERENCE
+        environment = mission.environment
     else:
         if not args.sysid >= 1 or args.sysid + args.count - 1 > 254 or args.count < 1:
             print("vehicle_sim: sysids must lie in 1..254", file=sys.stderr)
@@ -185,12 +196,18 @@ def main(argv: list[str] | None = None) -> int:
             args.frame,
             connect or parse_connection("udpout:127.0.0.1:14550"),
         )
+    try:
+        environment = _with_wind(environment or Environment(), args)
+    except ValueError as err:
+        print(f"vehicle_sim: {err}", file=sys.stderr)
+        return 2
     sim = Simulator(
         specs,
         reference,
         options=Options(estimate_delay=args.estimate_delay, speedup=args.speedup),
         epoch=time.time(),
         signing_key=key,
+        environment=environment,
     )
     links = sorted({str(s.connection) for s in specs})
     print(
@@ -199,7 +216,24 @@ def main(argv: list[str] | None = None) -> int:
         f"speedup {args.speedup:g}{', signed' if key is not None else ''}",
         flush=True,
     )
+    if not environment.calm:
+        print(f"vehicle_sim: environment: {describe(environment)}", flush=True)
     return asyncio.run(_run(sim, args.speedup, args.duration))
+
+
+def _with_wind(env: Environment, args: argparse.Namespace) -> Environment:
+    """``env`` with the wind the command line gives instead (each flag replaces its part)."""
+    w = env.wind
+    for flag, value, hi in (("--wind", args.wind, 20.0), ("--gusts", args.gusts, 10.0)):
+        if value is not None and not 0.0 <= value <= hi:
+            raise ValueError(f"{flag} must be 0..{hi:g} m/s, got {value:g}")
+    wind = replace(
+        w,
+        speed=w.speed if args.wind is None else args.wind,
+        direction=w.direction if args.wind_dir is None else math.radians(args.wind_dir % 360.0),
+        gusts=w.gusts if args.gusts is None else args.gusts,
+    )
+    return replace(env, wind=wind)
 
 
 async def _run(sim: Simulator, speedup: float, duration: float | None) -> int:
@@ -208,7 +242,10 @@ async def _run(sim: Simulator, speedup: float, duration: float | None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     await sim.run(speedup, stop, duration, on_open=lambda socks: _report(sim, socks))
-    print(f"vehicle_sim: stopped at t = {sim.t:.1f} s", flush=True)
+    lost = ""
+    if sim.link is not None:
+        lost = f"; datagrams lost {sim.link.lost_up} sent, {sim.link.lost_down} received"
+    print(f"vehicle_sim: stopped at t = {sim.t:.1f} s{lost}", flush=True)
     return 0
 
 

@@ -39,6 +39,7 @@ from vehicle_sim.autopilot import (
     StatusText,
     euler_of,
 )
+from vehicle_sim.environment import TelemetryNoise
 
 COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
 _FORCE_DISARM = 21196
@@ -123,8 +124,12 @@ class Endpoint:
         *,
         epoch: float = 0.0,
         signing: Signing | None = None,
+        noise: TelemetryNoise | None = None,
     ) -> None:
+        """``noise``: errors added to the position and velocity this vehicle reports
+        (vehicle_sim/environment.py); None: it reports the truth."""
         self.ap = autopilot
+        self.noise = noise
         self.sysid = autopilot.sysid
         self.reference = reference
         self.epoch = epoch
@@ -221,6 +226,8 @@ class Endpoint:
         if t + 1e-9 >= self._next_due:
             # one read of the state row for every message due now
             self._snap = self.ap.v.state[self.ap.i].tolist()
+            if self.noise is not None:
+                self._snap = self.noise.perturb(self._snap, t)
             try:
                 next_due = math.inf
                 for msg_id, interval in self._intervals.items():

@@ -20,9 +20,11 @@ Equations:
   nor over-speeds); throttle σ in [0, 1];
 * control allocation, eqs. (2) '+' and (3) 'x': ``[f, τx, τy, τz] = A ω²``;
 * rigid body, eq. (4), written in the world frame (the drag term is isotropic,
-  so ``R (K_drag ᵇv) = K_drag ᵉv``): ``dv/dt = g e3 − (f/m) R e3 − K_drag v``
-  with ``K_drag`` per vehicle (the paper's 0.0013 /s by default; an airframe of a real stack's
-  simulator can be draggier, see autopilot.py),
+  so ``R (K_drag ᵇv) = K_drag ᵉv``): ``dv/dt = g e3 − (f/m) R e3 − K_drag (v − w)``,
+  the drag on the velocity through the air (``w`` the wind at the vehicle, world NED
+  m/s; vehicle_sim/environment.py), with ``K_drag`` per vehicle (the paper's
+  0.0013 /s by default; an airframe of a real stack's simulator can be draggier, see
+  autopilot.py),
   ``dq/dt = ½ q ⊗ (0, ω)``, ``J dω/dt = −ω × Jω + τ``; the gyroscopic moment
   G_a is neglected, as in the paper;
 * ground contact: a vehicle on the ground (z >= 0) with thrust below its
@@ -156,9 +158,9 @@ def quat_to_dcm(q: np.ndarray, r: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def _derivative(s, throttle, alloc, p, kdrag, ds):
+def _derivative(s, throttle, alloc, p, kdrag, wind, ds):
     """ds = d(state)/dt of one vehicle (17,), throttle (4,) held constant, ``kdrag`` its
-    linear drag, 1/s."""
+    linear drag, 1/s, ``wind`` (3,) the air's velocity at it, world NED m/s."""
     m, g = p[0], p[1]
     jx, jy, jz = p[3], p[4], p[5]
     c_r, omega_b, t_m = p[6], p[7], p[8]
@@ -188,9 +190,9 @@ def _derivative(s, throttle, alloc, p, kdrag, ds):
     ds[1] = s[4]
     ds[2] = s[5]
     a = f / m
-    ds[3] = -a * bzx - kdrag * s[3]
-    ds[4] = -a * bzy - kdrag * s[4]
-    ds[5] = g - a * bzz - kdrag * s[5]
+    ds[3] = -a * bzx - kdrag * (s[3] - wind[0])
+    ds[4] = -a * bzy - kdrag * (s[4] - wind[1])
+    ds[5] = g - a * bzz - kdrag * (s[5] - wind[2])
     wx, wy, wz = s[10], s[11], s[12]
     ds[6] = 0.5 * (-qx * wx - qy * wy - qz * wz)
     ds[7] = 0.5 * (qw * wx + qy * wz - qz * wy)
@@ -230,11 +232,12 @@ def _ground_contact(s, alloc, p):
 
 
 @njit(cache=True)
-def rk4_step(state, throttle, alloc, p, drag, dt, landed):
+def rk4_step(state, throttle, alloc, p, drag, wind, dt, landed):
     """Advance every vehicle by dt seconds (classical RK4), in place.
 
     state (N, 17), throttle (N, 4) in [0, 1], alloc (N, 4, 4), p from
-    ``QuadParams.as_array``, drag (N,) each vehicle's linear drag, 1/s;
+    ``QuadParams.as_array``, drag (N,) each vehicle's linear drag, 1/s, wind (N, 3)
+    the air's velocity at each, world NED m/s (held over the step);
     ``landed`` (N,) is set True where a vehicle rests on the ground after the step.
     """
     n = state.shape[0]
@@ -248,16 +251,17 @@ def rk4_step(state, throttle, alloc, p, drag, dt, landed):
         u = throttle[i]
         a = alloc[i]
         kdrag = drag[i]
-        _derivative(s, u, a, p, kdrag, k1)
+        w = wind[i]
+        _derivative(s, u, a, p, kdrag, w, k1)
         for j in range(STATE_SIZE):
             tmp[j] = s[j] + 0.5 * dt * k1[j]
-        _derivative(tmp, u, a, p, kdrag, k2)
+        _derivative(tmp, u, a, p, kdrag, w, k2)
         for j in range(STATE_SIZE):
             tmp[j] = s[j] + 0.5 * dt * k2[j]
-        _derivative(tmp, u, a, p, kdrag, k3)
+        _derivative(tmp, u, a, p, kdrag, w, k3)
         for j in range(STATE_SIZE):
             tmp[j] = s[j] + dt * k3[j]
-        _derivative(tmp, u, a, p, kdrag, k4)
+        _derivative(tmp, u, a, p, kdrag, w, k4)
         for j in range(STATE_SIZE):
             s[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
         qn = math.sqrt(s[6] * s[6] + s[7] * s[7] + s[8] * s[8] + s[9] * s[9])

@@ -1,10 +1,13 @@
 """N simulated vehicles on one clock: physics, autopilots and MAVLink endpoints together.
 
 The simulator advances in frames of 10 ms of simulation time: every
-autopilot updates its vehicle's setpoint row, the physics and inner loops
-run 10 steps of 1 ms, and every endpoint emits the telemetry due. Datagrams
-from a ground station are delivered between frames, at the current
-simulation time.
+autopilot updates its vehicle's setpoint row, the wind at every vehicle is
+sampled, the physics and inner loops run 10 steps of 1 ms, and every endpoint
+emits the telemetry due. Datagrams from a ground station are delivered
+between frames, at the current simulation time. An ``environment``
+(mission.model.Environment, vehicle_sim/environment.py) adds wind and gusts,
+telemetry noise, latency on what the vehicles send (their answers too) and
+loss each way.
 
 ``Simulator.advance_to`` and ``Simulator.deliver`` are all an in-process
 driver needs (the offline runner uses them). ``Simulator.run`` is the live
@@ -22,9 +25,11 @@ import numpy as np
 
 from mission.connection import Connection
 from mission.geo import Geodetic
+from mission.model import Environment
 from mission.wire import Signing
 from vehicle_sim.autopilot import FLAVOURS, Autopilot, Options
 from vehicle_sim.endpoint import Endpoint, VehicleSocket
+from vehicle_sim.environment import LinkImpairment, TelemetryNoise, atmosphere
 from vehicle_sim.vehicles import Vehicles
 
 FRAME_DT = 0.01  # s of simulation time per frame
@@ -60,10 +65,12 @@ class Simulator:
         physics_dt: float = 0.001,
         epoch: float = 0.0,
         signing_key: bytes | None = None,
+        environment: Environment | None = None,
     ) -> None:
         """``signing_key``: every vehicle signs what it sends and accepts only signed
         frames (MAVLink 2 signing, mission.wire.Signing); None: until a ground station
-        installs a key with SETUP_SIGNING."""
+        installs a key with SETUP_SIGNING. ``environment``: wind, noise, latency and
+        loss (None: still air, the truth, a perfect link)."""
         if not specs:
             raise ValueError("no vehicles to simulate")
         sysids = [s.sysid for s in specs]
@@ -86,6 +93,13 @@ class Simulator:
             frames=[s.frame for s in specs],
             dt=physics_dt,
         )
+        env = environment or Environment()
+        self.environment = env
+        self.air = atmosphere(env, len(specs), FRAME_DT)
+        noisy = env.noise.position > 0.0 or env.noise.velocity > 0.0
+        self.link = (
+            LinkImpairment(env.latency, env.loss, env.seed) if env.latency or env.loss else None
+        )
         self.autopilots: list[Autopilot] = []
         self.endpoints: list[Endpoint] = []
         for i, s in enumerate(specs):
@@ -93,7 +107,10 @@ class Simulator:
             ap = FLAVOURS[s.flavour](self.vehicles, i, s.sysid, origin, options)
             self.autopilots.append(ap)
             signing = Signing(signing_key) if signing_key is not None else None
-            self.endpoints.append(Endpoint(ap, reference, epoch=epoch, signing=signing))
+            noise = TelemetryNoise(env.noise, env.seed, s.sysid) if noisy else None
+            self.endpoints.append(
+                Endpoint(ap, reference, epoch=epoch, signing=signing, noise=noise)
+            )
         self.t = 0.0
         self._frames = 0
 
@@ -109,10 +126,12 @@ class Simulator:
         return out
 
     def step_frame(self) -> list[tuple[int, bytes]]:
-        """One 10 ms frame: autopilots, physics, telemetry."""
+        """One 10 ms frame: autopilots, wind, physics, telemetry (what reaches the link now)."""
         t_next = (self._frames + 1) * FRAME_DT
         for ap in self.autopilots:
             ap.update(self.t, FRAME_DT)
+        if self.air is not None:
+            self.vehicles.wind[:] = self.air.sample(self.vehicles.pos)
         self.vehicles.step(self.steps_per_frame)
         self._frames += 1
         self.t = t_next
@@ -122,13 +141,24 @@ class Simulator:
             frames = ep.poll(t)
             if frames:
                 out.extend((i, frame) for frame in frames)
+        if self.link is not None:
+            self.link.send(t, out)
+            return self.link.arrived(t)
         return out
 
     def deliver(self, index: int, data: bytes) -> tuple[list[bytes], bool]:
-        """Hand vehicle ``index`` a datagram now; returns its replies, and if it held MAVLink."""
+        """Hand vehicle ``index`` a datagram now; returns its replies, and if it held MAVLink.
+
+        With an impaired link the datagram may be lost (nothing happens), and the replies
+        go out with the telemetry, as late (they come back from ``step_frame``)."""
+        if self.link is not None and not self.link.delivered():
+            return [], False
         ep = self.endpoints[index]
         before = ep.counters.packets
         replies = ep.receive(data, self.t)
+        if self.link is not None:
+            self.link.send(self.t, [(index, r) for r in replies])
+            replies = []
         return replies, ep.counters.packets > before
 
     def index_of(self, sysid: int) -> int:

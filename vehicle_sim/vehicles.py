@@ -19,10 +19,12 @@ from vehicle_sim.physics import QuadParams
 
 
 @njit(cache=False)
-def _advance(state, sp, mode, memory, c, qp, mixer, alloc, drag, dt, n_steps, throttle, landed):
+def _advance(
+    state, sp, mode, memory, c, qp, mixer, alloc, drag, wind, dt, n_steps, throttle, landed
+):
     for _ in range(n_steps):
         control.control_step(state, sp, mode, memory, c, qp, mixer, dt, throttle)
-        physics.rk4_step(state, throttle, alloc, qp, drag, dt, landed)
+        physics.rk4_step(state, throttle, alloc, qp, drag, wind, dt, landed)
 
 
 class Vehicles:
@@ -30,7 +32,9 @@ class Vehicles:
 
     ``state`` (N, 17) is physics.py's layout; ``setpoint`` (N, 11) and
     ``mode`` (N,) are control.py's; ``drag`` (N,) each vehicle's linear drag
-    (1/s). Row i is vehicle i in every array.
+    (1/s); ``wind`` (N, 3) the air's velocity at each (world NED m/s, still air by
+    default; the simulator's environment sets it every frame). Row i is vehicle i in
+    every array.
     """
 
     def __init__(
@@ -69,6 +73,7 @@ class Vehicles:
         self.mode = np.zeros(n, dtype=np.int64)
         self.memory = np.zeros((n, control.MEMORY_SIZE))
         self.drag = physics.airframe_drag(n, self.params)
+        self.wind = np.zeros((n, 3))
         self.throttle = np.zeros((n, 4))
         self.landed = positions[:, 2] >= 0.0
         self.time = 0.0
@@ -94,6 +99,7 @@ class Vehicles:
             self.mixer,
             self.alloc,
             self.drag,
+            self.wind,
             self.dt,
             n_steps,
             self.throttle,
