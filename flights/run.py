@@ -51,6 +51,7 @@ def fly_offline(
     keep=None,
     stop_when=None,
     after: float = 0.0,
+    restart: tuple[float, float] | None = None,
 ) -> OfflineResult:
     """Fly ``mission`` on simulated vehicles in process; returns the GCS summary.
 
@@ -61,6 +62,10 @@ def fly_offline(
     ``stop_when(sim, station)`` returning True acts like Ctrl-C on a live GCS:
     it shuts down (every vehicle left holding) and stops when done.
     ``after`` s more are simulated once the GCS has stopped (nobody commanding).
+    ``restart`` (at, gap): the GCS dies ``at`` s into the formation (nothing more is
+    sent; like SIGKILL) and a new one starts ``gap`` s later against the flying fleet
+    (it records nothing); the result is the new GCS's. ``on_frame`` sees the dead one
+    in between.
     """
     clock = ManualClock(epoch=OFFLINE_EPOCH)
     sim = Simulator(
@@ -90,8 +95,23 @@ def fly_offline(
             pending = replies
 
     stopping = False
+    dead_since: float | None = None
     try:
         while not station.done and sim.t < limit:
+            if restart is not None and dead_since is None and restart[0] >= 0.0:
+                m = station.manager
+                if m.formation_start is not None and sim.t - m.formation_start >= restart[0]:
+                    dead_since = sim.t
+                    station.close()
+            if dead_since is not None:
+                sim.step_frame()  # the vehicles fly on; what they send reaches nobody
+                clock.t = sim.t
+                if on_frame is not None:
+                    on_frame(sim, station)
+                if sim.t - dead_since >= restart[1]:
+                    station = GroundStation(mission)
+                    dead_since, restart = None, None
+                continue
             if stop_when is not None and not stopping and stop_when(sim, station):
                 stopping = True
                 to_vehicles(station.shutdown(clock.t))

@@ -26,6 +26,10 @@ Preparation of one vehicle:
   arm → climb on a position setpoint → ready.
 * An ``external`` leader is only watched: streams, then ready when its
   position is known in the common frame.
+* A vehicle found armed and flying when it would be armed (this GCS started
+  against an airborne fleet, e.g. after the last one died) is **attached**: no
+  takeoff; it holds where it is until every vehicle is ready, and the
+  formation (a scripted leader's profile from its start) begins from there.
 
 Formation: each new leader LOCAL_POSITION_NED runs the law (gcs/formation.py)
 and sends every follower its setpoint; the supervisor drives a scripted
@@ -284,6 +288,8 @@ class Manager:
         #: Vehicles lost during the formation, by name; when each one's trouble began.
         self.lost: set[str] = set()
         self._trouble_since: dict[int, float] = {}
+        #: Vehicles found flying at bring-up and attached without a takeoff.
+        self.attached: set[str] = set()
         #: The last control cycle, for the record, and how many there have been.
         self.cycle: Cycle | None = None
         self.cycles = 0
@@ -677,6 +683,14 @@ class Manager:
                     d.mode_name(d.guided),
                 )
                 self._set_step(s, task, Step.MODE, now)
+            elif s.armed and _airborne(s):
+                # attach: flying already (a GCS restarted mid-flight), at its altitude
+                task.ground_z = float(s.local_pos[2]) + s.vehicle.takeoff_altitude
+                task.target = s.local_pos.copy()
+                self.attached.add(s.name)
+                log.info("%s (%d) is flying already: attached where it is, no takeoff",
+                         s.name, s.sysid)  # fmt: skip
+                self._set_step(s, task, Step.READY, now)
             elif s.armed:
                 task.ground_z = float(s.local_pos[2]) if s.local_pos is not None else None
                 if d.takeoff_by_command:
@@ -912,6 +926,7 @@ class Manager:
             "end_reason": self.end_reason,
             "formation": self.metrics.summary(),
             "lost": sorted(self.lost),
+            "attached": sorted(self.attached),
             "cycle_errors": self.cycle_errors,
             "vehicles": {
                 s.name: {

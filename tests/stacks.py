@@ -9,6 +9,7 @@ tlog alone (flights/tlog_figures.py), never taken from the GCS's own summary.
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 import warnings
@@ -188,10 +189,19 @@ def assert_agrees_with_the_tlog(
             assert abs(p[key] - theirs[key]) <= tol, (theirs["label"], key, p, theirs)
 
 
-def gcs_dies(kind: str, mission: Path, speedup: float, workdir: Path, listen: float = 10.0) -> dict:
+def gcs_dies(
+    kind: str,
+    mission: Path,
+    speedup: float,
+    workdir: Path,
+    listen: float = 10.0,
+    restart: float | None = None,
+) -> dict:
     """Fly ``mission`` on real ``kind`` vehicles, SIGKILL the GCS 4 s into the formation,
     then listen where it listened for ``listen`` flight seconds: every vehicle's flight
-    modes seen (custom_mode, in order) and how far it moved, m. Run in a process of its
+    modes seen (custom_mode, in order) and how far it moved, m. With ``restart`` (s), a new
+    GCS is then started against the airborne fleet for a formation phase that long: its
+    exit status, summary and tlog's altitudes (``restarted``). Run in a process of its
     own (it enters a private network namespace as root): ``python -c`` below."""
     import os
     import signal
@@ -250,22 +260,55 @@ def gcs_dies(kind: str, mission: Path, speedup: float, workdir: Path, listen: fl
                         first.setdefault(sysid, here)
                         last[sysid] = here
             time.sleep(0.005)
-        return {
+        for s in socks:
+            s.close()
+        seen = {
             "modes": {str(k): v for k, v in modes.items()},
             "moved": {str(k): float(np.linalg.norm(last[k] - first[k])) for k in last},
         }
+        if restart is not None:
+            seen["restarted"] = _restart_gcs(mission, links, speedup, restart, workdir)
+        return seen
     finally:
         fleet.stop()
 
 
-def run_gcs_dies(kind: str, mission: Path, speedup: float, workdir: Path) -> dict:
+def _restart_gcs(mission: Path, links: list[str], speedup: float, duration: float,
+                 workdir: Path) -> dict:  # fmt: skip
+    """A new GCS against the flying fleet: its status, summary, and every vehicle's first,
+    lowest and highest altitude above its origin in its tlog (m, up)."""
+    from pymavlink import mavutil
+
+    summary, tlog = workdir / "restart-summary.json", workdir / "restart.tlog"
+    args = [sys.executable, "-m", "gcs", str(mission), "--speedup", f"{speedup:g}", "--quiet",
+            "--duration", f"{duration:g}", "--summary", str(summary),
+            "--tlog", str(tlog)]  # fmt: skip
+    for link in links:
+        args += ["--listen", link]
+    proc = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=240)
+    heights: dict[str, list[float]] = {}
+    log = mavutil.mavlink_connection(str(tlog))
+    while (msg := log.recv_match(type="LOCAL_POSITION_NED")) is not None:
+        h = heights.setdefault(str(msg.get_srcSystem()), [-msg.z, math.inf, -math.inf])
+        h[1], h[2] = min(h[1], -msg.z), max(h[2], -msg.z)
+    return {
+        "status": proc.returncode,
+        "stderr": proc.stderr[-2000:],
+        "summary": json.loads(summary.read_text()) if summary.exists() else None,
+        "heights": heights,
+    }
+
+
+def run_gcs_dies(
+    kind: str, mission: Path, speedup: float, workdir: Path, restart: float | None = None
+) -> dict:
     """``gcs_dies`` in a process of its own; returns what it saw."""
     here = str(Path(__file__).parent)
     code = (
         f"import json, sys; sys.path.insert(0, {here!r}); import stacks; "
         "from pathlib import Path; "
         f"print(json.dumps(stacks.gcs_dies({kind!r}, Path({str(mission)!r}), {speedup!r}, "
-        f"Path({str(workdir)!r}))))"
+        f"Path({str(workdir)!r}), restart={restart!r})))"
     )
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                           text=True, timeout=300)  # fmt: skip

@@ -450,3 +450,30 @@ def test_same_mission_flies_the_same_way_twice():
     b = fly_offline(short(seconds=5.0))
     assert a.summary == b.summary
     assert math.isclose(a.sim_time, b.sim_time)
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_a_gcs_started_against_an_airborne_fleet_attaches_and_flies_the_formation(flavour):
+    """The GCS dies 5 s into the formation; 4 s later a new one starts against the fleet
+    in the air (ArduCopter braked and holding in GUIDED, PX4 holding after its offboard
+    loss). It takes nobody off again: every vehicle is attached where it flies, and the
+    formation is flown and formed from there."""
+    rows, stations = [], []
+
+    def hook(sim, station):
+        if station not in stations:
+            stations.append(station)
+        taking_off = [a.flight.taking_off for a in sim.autopilots]
+        rows.append((sim.t, sim.vehicles.pos.copy(), taking_off))
+
+    result = fly_offline(short(seconds=15.0), flavour=flavour, restart=(5.0, 4.0), on_frame=hook)
+    s = result.summary
+    assert s["phase"] == "done" and s["lost"] == [], s["end_reason"]
+    assert len(stations) == 2 and result.station is stations[1]
+    assert s["attached"] == sorted(v.name for v in PAPER.vehicles)
+    assert s["formation"]["time_to_form"] is not None
+    killed = stations[0].manager.formation_start + 5.0
+    after = [r for r in rows if r[0] >= killed]
+    assert not any(any(r[2]) for r in after)  # no takeoff after the restart
+    up = np.array([-r[1][:, 2] for r in after])
+    assert np.all(up > 2.5) and np.all(up < 3.5)  # at their altitude throughout

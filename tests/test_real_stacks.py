@@ -162,27 +162,48 @@ PX4_HOLD, PX4_RTL, GUIDED = (4 << 16) | (3 << 24), (4 << 16) | (5 << 24), 4
 
 
 @needs_px4
-def test_px4_holds_when_the_gcs_dies(tmp_path):
+def test_px4_holds_when_the_gcs_dies_and_a_new_gcs_attaches(tmp_path):
     """With COM_OBL_RC_ACT set to Hold at bring-up, PX4 keeps its last setpoint for
     COM_OF_LOSS_T after the GCS is killed, then holds: never Return, which would fly
-    every follower home across the others."""
-    seen = run_gcs_dies("px4-sih", PAIR, 2, tmp_path)
+    every follower home across the others. A GCS started then attaches to the hovering
+    pair (OFFBOARD again, no takeoff) and flies the formation. The follower that overran
+    its leader when the first GCS died starts 4-5 m off its slot, and PX4 SIH's estimator
+    floor (README) keeps it from "formed" (0.3 m held 3 s) within the 30 s (a normal
+    flight of this pair formed after 16 s): measured RMS 1.02 m over the phase."""
+    seen = run_gcs_dies("px4-sih", PAIR, 2, tmp_path, restart=30.0)
     for sysid in ("1", "2"):
         assert seen["modes"][sysid][-1] == PX4_HOLD, seen
         assert PX4_RTL not in seen["modes"][sysid], seen
+    assert_attached(seen["restarted"], formed=False)
+    (phase,) = seen["restarted"]["summary"]["formation"]["phases"]
+    assert phase["rms_all"] <= 1.3, phase
 
 
 @needs_arducopter
-def test_arducopter_brakes_and_holds_in_guided_when_the_gcs_dies(tmp_path):
-    """GUID_TIMEOUT: the last velocity for 3 s, then a stop, still in GUIDED."""
-    seen = run_gcs_dies(
-        "arducopter-sitl",
-        PAIR,
-        4,
-        tmp_path,
-    )
+def test_arducopter_brakes_and_holds_in_guided_when_the_gcs_dies_and_a_new_gcs_attaches(
+    tmp_path,
+):
+    """GUID_TIMEOUT: the last velocity for 3 s, then a stop, still in GUIDED. A GCS started
+    then attaches to the hovering pair (no takeoff) and flies the formation."""
+    seen = run_gcs_dies("arducopter-sitl", PAIR, 4, tmp_path, restart=20.0)
     assert seen["modes"]["2"] == [GUIDED], seen
     assert seen["moved"]["2"] < 2.0 * 3.5 + 2.0, seen  # 2 m/s for 3 s and a 1.7 m stop
+    assert_attached(seen["restarted"])
+
+
+def assert_attached(run: dict, formed: bool = True) -> None:
+    """The restarted GCS took nobody off again (no vehicle more than 1 m above or below
+    where it was found, in the GCS's tlog: a takeoff climbs 3 m), attached both and
+    completed the flight; formed (exit 0)."""
+    summary = run["summary"]
+    assert summary is not None, run["stderr"]
+    assert summary["attached"] == ["follower", "leader"], summary
+    assert summary["phase"] == "done" and summary["end_reason"] == "flight complete", summary
+    if formed:
+        assert run["status"] == 0, run["stderr"]
+        assert summary["formation"]["time_to_form"] is not None, summary["formation"]
+    for sysid, (first, low, high) in run["heights"].items():
+        assert first - 1.0 <= low and high <= first + 1.0, (sysid, first, low, high)
 
 
 @pytest.mark.parametrize(
