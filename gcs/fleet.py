@@ -117,6 +117,8 @@ class VehicleState:
     #: (MAV_TYPE, MAV_AUTOPILOT) from its first genuine HEARTBEAT.
     identity: tuple[int, int] | None = None
     position_updates: int = 0
+    #: Times its time_boot_ms went back by more than REBOOT_JUMP (it rebooted).
+    reboots: int = 0
     #: LOCAL_POSITION_NED samples ignored as duplicates or older than the newest.
     out_of_order: int = 0
 
@@ -231,6 +233,7 @@ class Fleet:
         if s.boot_time is not None and boot < s.boot_time - REBOOT_JUMP:
             s.boot_time = s.clock_offset = None  # the vehicle rebooted
             s.position_filter.reset()
+            s.reboots += 1
         if s.boot_time is not None and boot <= s.boot_time:
             s.out_of_order += 1
             return True  # a duplicate or reordered sample: keep the newer one

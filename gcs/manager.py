@@ -26,6 +26,11 @@ Preparation of one vehicle:
   arm → climb on a position setpoint → ready.
 * An ``external`` leader is only watched: streams, then ready when its
   position is known in the common frame.
+* A follower that reboots in flight (its time_boot_ms goes back; a vehicle heard
+  without positions is asked for its streams again until they show it) is
+  brought up again the same way from where it came down, and rejoins the
+  formation; meanwhile it gets no formation setpoint. One merely disarmed is
+  never re-armed.
 * A vehicle found armed and flying when it would be armed (this GCS started
   against an airborne fleet, e.g. after the last one died) is **attached**: no
   takeoff; it holds where it is until every vehicle is ready, and the
@@ -69,6 +74,9 @@ Outgoing = tuple[int, Message]
 COMMAND_RETRY = 1.0
 MODE_RETRY = 1.5
 ARM_RETRY = 2.0
+#: A vehicle heard (HEARTBEAT) without positions in flight is asked for its streams again
+#: this often, s (a rebooted autopilot has forgotten them).
+STREAM_RETRY = 2.0
 #: Give up re-sending one command after this many tries (the step retries it later).
 COMMAND_TRIES = 5
 #: A climb that has not reached this fraction of the takeoff altitude...
@@ -248,6 +256,8 @@ class _Task:
     stale: bool = False
     origin_next: float = 0.0  # next GPS_GLOBAL_ORIGIN / HOME_POSITION request
     param_tries: int = 0  # PARAM_SETs of the setpoint-loss action sent so far
+    reboots: int = 0  # the vehicle's reboots (fleet.py) this task knows of
+    streams_next: float = 0.0  # next stream request to a vehicle heard without positions
 
 
 class Manager:
@@ -290,6 +300,10 @@ class Manager:
         self._trouble_since: dict[int, float] = {}
         #: Vehicles found flying at bring-up and attached without a takeoff.
         self.attached: set[str] = set()
+        #: Followers being brought up again after a reboot in flight (sysids), and those
+        #: that rejoined (names).
+        self._rejoining: set[int] = set()
+        self.rejoined: set[str] = set()
         #: The last control cycle, for the record, and how many there have been.
         self.cycle: Cycle | None = None
         self.cycles = 0
@@ -400,10 +414,13 @@ class Manager:
         return self._out_of_hand(self.fleet.leader, now) is None
 
     def _hold_followers(self, now: float) -> list[Outgoing]:
-        """Zero velocity to every follower, kept as its last setpoint."""
+        """Zero velocity to every follower (but one being brought up again), kept as its
+        last setpoint."""
         ms = self._ms(now)
         out: list[Outgoing] = []
         for f in self.followers:
+            if f.sysid in self._rejoining:
+                continue
             msg = ap.velocity_setpoint(f.sysid, ms, np.zeros(3))
             self._follower_out[f.sysid] = msg
             out.append((f.sysid, msg))
@@ -461,6 +478,8 @@ class Manager:
         out: list[Outgoing] = []
         ms = self._ms(now)
         for i, f in enumerate(self.followers):
+            if f.sysid in self._rejoining:
+                continue  # being brought up again: its own sequence talks to it
             if cmd.valid[i]:
                 acc = accel[i] if self.params.accel_feedforward else None
                 yaw = None if math.isnan(cmd.yaw[i]) else float(cmd.yaw[i])
@@ -607,6 +626,8 @@ class Manager:
                     out.append((s.sysid, ap.position_setpoint(s.sysid, self._ms(now), task.target)))
             ready &= _ready(s, task)
         if ready:
+            for s in self.fleet.vehicles.values():
+                self.tasks[s.sysid].reboots = s.reboots
             self.formation_start = now
             self.law_state = formation.LawState()
             leader = self.fleet.leader
@@ -772,9 +793,9 @@ class Manager:
             self.end_reason = "flight complete"
             self._set_phase(Phase.END, now, f"{self.mission.end_action} ({self.end_reason})")
             return self._end(now, True)
-        out: list[Outgoing] = []
         leader = self.fleet.leader
         self._watch_for_losses(now)
+        out = self._bring_back(now, setpoint_due)
         if not setpoint_due:
             return out
         ms = self._ms(now)
@@ -808,6 +829,43 @@ class Manager:
         elif now - self._last_cycle > 2.5 / self.gcs.rate:
             # leader telemetry slower than the setpoint rate: keep the followers' stream alive
             out += [(sysid, msg) for sysid, msg in self._follower_out.items()]
+        return out
+
+    def _bring_back(self, now: float, setpoint_due: bool) -> list[Outgoing]:
+        """A follower that rebooted in flight (its time went back: on the ground, disarmed,
+        its streams gone) is brought up again the way it was at first (streams, loss
+        action, mode, arm, takeoff) and rejoins the formation once ready, its integrator
+        reset; until then it gets no formation setpoint (one would cancel its takeoff).
+        A follower merely disarmed (a pilot's kill switch) is never re-armed."""
+        out: list[Outgoing] = []
+        for s in self.fleet.vehicles.values():
+            task = self.tasks[s.sysid]
+            # heard, but no positions: a rebooted autopilot has forgotten its streams
+            # (ArduCopter then sends HEARTBEAT only); the next one shows its new time
+            heard_only = s.heard(now) and not s.fresh(now, self.gcs.stale_timeout)
+            if heard_only and now >= task.streams_next and not self.commands.busy(s.sysid):
+                task.streams_next = now + STREAM_RETRY
+                self._request_streams(s)
+        for f in self.followers:
+            task = self.tasks[f.sysid]
+            if f.reboots > task.reboots:
+                log.warning("%s (%d) rebooted: bringing it up again to rejoin", f.name, f.sysid)
+                self.tasks[f.sysid] = task = _Task(reboots=f.reboots, since=now)
+                self._rejoining.add(f.sysid)
+                self._follower_out.pop(f.sysid, None)
+            if f.sysid not in self._rejoining:
+                continue
+            self._request_origin(f, task, now)
+            self._sequence(f, task, now)
+            if setpoint_due and task.target is not None:
+                out.append((f.sysid, ap.position_setpoint(f.sysid, self._ms(now), task.target)))
+            if _ready(f, task):
+                self._rejoining.discard(f.sysid)
+                self.rejoined.add(f.name)
+                self.lost.discard(f.name)
+                log.info("%s (%d) rejoined the formation", f.name, f.sysid)
+        out += self._params_out
+        self._params_out = []
         return out
 
     def _may_coast(self, leader: VehicleState, now: float) -> bool:
@@ -927,6 +985,7 @@ class Manager:
             "formation": self.metrics.summary(),
             "lost": sorted(self.lost),
             "attached": sorted(self.attached),
+            "rejoined": sorted(self.rejoined),
             "cycle_errors": self.cycle_errors,
             "vehicles": {
                 s.name: {

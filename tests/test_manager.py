@@ -477,3 +477,29 @@ def test_a_gcs_started_against_an_airborne_fleet_attaches_and_flies_the_formatio
     assert not any(any(r[2]) for r in after)  # no takeoff after the restart
     up = np.array([-r[1][:, 2] for r in after])
     assert np.all(up > 2.5) and np.all(up < 3.5)  # at their altitude throughout
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_a_follower_that_reboots_in_flight_is_brought_up_again_and_rejoins(flavour):
+    """follower2's flight controller restarts 5 s into the formation: its motors stop and
+    it falls, its clock starts again. The others fly on; it is brought up again from
+    the ground the way it was at first (never sent a formation setpoint meanwhile, which
+    would cancel its takeoff) and flies back into its slot; the flight completes."""
+    rec = Recorder()
+    result = fly_offline(
+        short(seconds=45.0), flavour=flavour, on_frame=rec.once_at(5.0, lambda sim: sim.reboot(2))
+    )
+    s = result.summary
+    assert s["phase"] == "done", s["end_reason"]
+    assert s["rejoined"] == ["follower2"] and s["lost"] == []
+    assert exit_status(s)[0] == 0
+    down = rec.between(5.0, 45.0)
+    landed = next(r for r in down if r["pos"][2, 2] > -0.05)  # it fell to the ground
+    assert not landed["armed"][2]
+    back = next(r for r in down if r["t"] > landed["t"] and r["armed"][2])
+    assert back["modes"][2] == GUIDED[flavour]
+    # the others kept their slots throughout
+    others = [0, 2, 3]  # followers 1, 3, 4 (errors are per follower)
+    assert max(np.nanmax(r["errors"][others]) for r in down) < 0.3
+    end = rec.between(40.0, 45.0)
+    assert end and all(r["errors"][1] < 0.3 for r in end)  # follower2 back in its slot

@@ -113,6 +113,9 @@ class Simulator:
             )
         self.t = 0.0
         self._frames = 0
+        #: Simulation time each vehicle (re)booted at, s: its own clock is t − boot_at.
+        self.boot_at = [0.0] * len(self.specs)
+        self.options, self.epoch = options, epoch
 
     @property
     def n(self) -> int:
@@ -128,8 +131,8 @@ class Simulator:
     def step_frame(self) -> list[tuple[int, bytes]]:
         """One 10 ms frame: autopilots, wind, physics, telemetry (what reaches the link now)."""
         t_next = (self._frames + 1) * FRAME_DT
-        for ap in self.autopilots:
-            ap.update(self.t, FRAME_DT)
+        for i, ap in enumerate(self.autopilots):
+            ap.update(self.t - self.boot_at[i], FRAME_DT)
         if self.air is not None:
             self.vehicles.wind[:] = self.air.sample(self.vehicles.pos)
         self.vehicles.step(self.steps_per_frame)
@@ -138,7 +141,7 @@ class Simulator:
         out: list[tuple[int, bytes]] = []
         t = self.t
         for i, ep in enumerate(self.endpoints):
-            frames = ep.poll(t)
+            frames = ep.poll(t - self.boot_at[i])
             if frames:
                 out.extend((i, frame) for frame in frames)
         if self.link is not None:
@@ -155,11 +158,27 @@ class Simulator:
             return [], False
         ep = self.endpoints[index]
         before = ep.counters.packets
-        replies = ep.receive(data, self.t)
+        replies = ep.receive(data, self.t - self.boot_at[index])
         if self.link is not None:
             self.link.send(self.t, [(index, r) for r in replies])
             replies = []
         return replies, ep.counters.packets > before
+
+    def reboot(self, index: int) -> None:
+        """Vehicle ``index``'s autopilot restarts now, as a power cycle of its flight
+        controller: disarmed (its motors stop, so in the air it falls), in its boot mode,
+        its clock (time_boot_ms) from zero, position estimate not ready for
+        ``estimate_delay``, streams back to its flavour's defaults; its parameters (kept
+        in EEPROM) and signing key stay."""
+        spec, old_ap, old_ep = self.specs[index], self.autopilots[index], self.endpoints[index]
+        ap = FLAVOURS[spec.flavour](self.vehicles, index, spec.sysid, old_ap.origin, self.options)
+        ap.params = old_ap.params
+        self.autopilots[index] = ap
+        self.endpoints[index] = Endpoint(
+            ap, self.reference, epoch=self.epoch + self.t, signing=old_ep.signing,
+            noise=old_ep.noise,
+        )  # fmt: skip
+        self.boot_at[index] = self.t
 
     def index_of(self, sysid: int) -> int:
         return next(i for i, s in enumerate(self.specs) if s.sysid == sysid)
