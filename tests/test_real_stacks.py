@@ -45,6 +45,10 @@ from flights.report import PLOTS
 from mission.wire import FrameEncoder, Signing, mavlink
 
 WIND = ("--wind", "5", "--turbulence", "2", "--wind-dir", "45")
+#: The paper mission with its turn ramped in, and entered at once: the second is marked
+#: slow (scripts/test -m slow) to keep the suite near 10 minutes; calm ArduCopter flies
+#: it in the default run (test_arducopter_sitl_flies_the_paper_formation_entering_...)
+RAMPS = ["ramped", pytest.param("ramp0", marks=pytest.mark.slow)]
 
 
 def paper(tmp_path, ramp: str):
@@ -97,7 +101,7 @@ def test_arducopter_sitl_flies_the_paper_formation_entering_the_turn_at_once(tmp
 
 
 @needs_arducopter
-@pytest.mark.parametrize("ramp", ["ramped", "ramp0"])
+@pytest.mark.parametrize("ramp", RAMPS)
 def test_arducopter_sitl_flies_the_paper_formation_in_wind(tmp_path, ramp):
     """SIM_WIND_SPD 5, SIM_WIND_TURB 2, SIM_WIND_T 1 (the same wind at every height)."""
     flight = fly(tmp_path / "flight", "arducopter-sitl", paper(tmp_path, ramp), 4, *WIND)
@@ -128,7 +132,7 @@ def test_arducopter_sitl_on_the_follow_modes_own_profile(tmp_path):
 
 
 @needs_px4
-@pytest.mark.parametrize("ramp", ["ramped", "ramp0"])
+@pytest.mark.parametrize("ramp", RAMPS)
 def test_px4_sih_flies_the_paper_formation(tmp_path, ramp):
     flight = fly(tmp_path / "flight", "px4-sih", paper(tmp_path, ramp), 2)
     f = flight.figures
@@ -192,8 +196,9 @@ def test_arducopter_brakes_and_holds_in_guided_when_the_gcs_dies_and_a_new_gcs_a
 
 
 def assert_attached(run: dict, formed: bool = True) -> None:
-    """The restarted GCS took nobody off again (no vehicle more than 1 m above or below
-    where it was found, in the GCS's tlog: a takeoff climbs 3 m), attached both and
+    """The restarted GCS took nobody off again (no vehicle more than 1.5 m above or below
+    where it was found, in the GCS's tlog: a takeoff climbs 3 m; a PX4 follower follows
+    its leader's altitude, whose estimate can sit a metre off), attached both and
     completed the flight; formed (exit 0)."""
     summary = run["summary"]
     assert summary is not None, run["stderr"]
@@ -203,7 +208,7 @@ def assert_attached(run: dict, formed: bool = True) -> None:
         assert run["status"] == 0, run["stderr"]
         assert summary["formation"]["time_to_form"] is not None, summary["formation"]
     for sysid, (first, low, high) in run["heights"].items():
-        assert first - 1.0 <= low and high <= first + 1.0, (sysid, first, low, high)
+        assert first - 1.5 <= low and high <= first + 1.5, (sysid, first, low, high)
 
 
 @pytest.mark.parametrize(
