@@ -1,5 +1,6 @@
 """A signed flight over loopback UDP: ``vehicle_sim --signing-key`` and ``gcs --signing-key``
-with a relay between them that records every frame, and a forger.
+with a relay between them (tests/impairment.py, here impairing nothing) that records the
+leader's frames, and a forger.
 
 The forger claims the leader before the vehicles exist (unsigned, and signed with a
 wrong key), replays genuine leader frames through the leader's own path in flight,
@@ -10,65 +11,20 @@ formation flies as if none of it happened.
 from __future__ import annotations
 
 import json
-import select
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 from conftest import start_sim
+from impairment import Relay, bound
 
-from mission.wire import FrameDecoder, FrameEncoder, Signing, mavlink
+from mission.wire import FrameEncoder, Signing, mavlink
 
 ROOT = Path(__file__).resolve().parent.parent
 PAIR = ROOT / "mission" / "pair_straight.yaml"
 PASSPHRASE = "formation-gcs test key"
-
-
-def bound() -> socket.socket:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    return s
-
-
-class Relay(threading.Thread):
-    """Vehicles -> relay -> GCS and back, one upstream socket per vehicle address (so
-    the GCS sees one address per vehicle); keeps the leader's frames as they passed."""
-
-    def __init__(self, gcs: tuple[str, int]) -> None:
-        super().__init__(daemon=True)
-        self.gcs = gcs
-        self.down = bound()
-        self.up: dict[tuple[str, int], socket.socket] = {}
-        self.leader_frames: list[bytes] = []
-        self.leader_up: socket.socket | None = None
-        self.leader_addr: tuple[str, int] | None = None
-        self.stop = threading.Event()
-        self._decoder = FrameDecoder()
-
-    @property
-    def port(self) -> int:
-        return self.down.getsockname()[1]
-
-    def run(self) -> None:
-        while not self.stop.is_set():
-            socks = [self.down, *self.up.values()]
-            for s in select.select(socks, [], [], 0.05)[0]:
-                data, addr = s.recvfrom(65536)
-                if s is self.down:
-                    up = self.up.get(addr)
-                    if up is None:
-                        up = self.up[addr] = bound()
-                    up.sendto(data, self.gcs)
-                    for msg, frame in self._decoder.feed(data):
-                        if msg.get_srcSystem() == 1:
-                            self.leader_up, self.leader_addr = up, addr
-                            self.leader_frames.append(frame)
-                else:
-                    vehicle = next(a for a, u in self.up.items() if u is s)
-                    self.down.sendto(data, vehicle)
 
 
 def test_a_signed_flight_refuses_forgeries_replays_and_unsigned_commands(tmp_path: Path) -> None:
