@@ -183,15 +183,18 @@ class Fleet:
         self.wind = wind if wind is not None else mission.environment.wind
         self.private_network = private_network
         self.procs: list[subprocess.Popen] = []
+        self._launches: list[tuple[list[str], Path, Path, dict | None]] = []
 
     def start(self) -> list[str]:
         """Start every vehicle; returns the GCS links to listen on."""
         raise NotImplementedError
 
-    def _spawn(self, args: list[str], cwd: Path, log: Path, env: dict | None = None):
+    def _spawn(
+        self, args: list[str], cwd: Path, log: Path, env: dict | None = None, mode: str = "w"
+    ):
         cwd.mkdir(parents=True, exist_ok=True)
         log.parent.mkdir(parents=True, exist_ok=True)
-        out = open(log, "w")  # noqa: SIM115 (the child owns it)
+        out = open(log, mode)  # noqa: SIM115 (the child owns it)
         try:
             proc = subprocess.Popen(
                 args, cwd=cwd, stdout=out, stderr=subprocess.STDOUT, env=env,
@@ -200,7 +203,22 @@ class Fleet:
         finally:
             out.close()
         self.procs.append(proc)
+        self._launches.append((args, cwd, log, env))
         return proc
+
+    def power_cycle(self, index: int) -> None:
+        """Kill real instance ``index`` (the mission's vehicle order) and start it again
+        as it was started: a power cycle of that vehicle's flight controller (SITL starts
+        again on the ground at its home; its log goes on in the same file)."""
+        if len(self._launches) != len(self.mission.vehicles):
+            raise NotImplementedError("a power cycle needs one process per vehicle")
+        proc = self.procs[index]
+        _signal_group(proc, signal.SIGKILL)
+        proc.wait()
+        args, cwd, log, env = self._launches[index]
+        self._spawn(args, cwd, log, env, mode="a")
+        self.procs[index] = self.procs.pop()
+        self._launches[index] = self._launches.pop()
 
     def exited(self) -> list[tuple[int, int]]:
         """(pid, status) of vehicle processes that have exited."""

@@ -141,6 +141,11 @@ def arm(target: int, armed: bool = True) -> Message:
     return command_long(target, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if armed else 0.0)
 
 
+def reboot(target: int) -> Message:
+    """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: restart the autopilot (param1 1)."""
+    return command_long(target, mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1.0)
+
+
 def message_interval(target: int, msg_id: int, rate_hz: float) -> Message:
     """MAV_CMD_SET_MESSAGE_INTERVAL (rate 0: stop the stream)."""
     interval = 1e6 / rate_hz if rate_hz > 0 else -1.0

@@ -5,32 +5,42 @@ Commands (each is logged, with the answer):
 * ``move SYSID`` — a vehicle restarted on a new address: pin SYSID to the
   address it was last claimed from (gcs/link.py never moves a pin by itself);
 * ``claims`` — which pinned sysids are claimed from another address, and where;
+* ``reboot SYSID`` — restart a disarmed vehicle's autopilot (MAV_CMD_PREFLIGHT_
+  REBOOT_SHUTDOWN, sent once; its answer is logged);
 * ``stop`` — end the flight as Ctrl-C does: every vehicle left holding;
 * ``help``.
 
-No I/O here beyond the links' own ``move``: ``handle`` takes a line and
-returns the answer; gcs/__main__.py feeds it standard input.
+No I/O here beyond the links' own ``move`` and the manager's outbox: ``handle``
+takes a line and returns the answer; gcs/__main__.py feeds it standard input.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from gcs.link import Link, UdpInLink
 
 log = logging.getLogger("gcs.console")
 
-HELP = "commands: move SYSID | claims | stop | help"
+HELP = "commands: move SYSID | claims | reboot SYSID | stop | help"
 
 
 class Console:
     """Operator commands for the links of one flight and its stop event."""
 
-    def __init__(self, links: Sequence[Link], stop: asyncio.Event) -> None:
+    def __init__(
+        self,
+        links: Sequence[Link],
+        stop: asyncio.Event,
+        reboot: Callable[[int], str] | None = None,
+    ) -> None:
+        """``reboot(sysid)`` asks the manager to restart a vehicle (None: no ``reboot``
+        command)."""
         self.links = links
         self.stop = stop
+        self.reboot = reboot
 
     def handle(self, line: str) -> str:
         """Run one command line; returns the answer (also logged)."""
@@ -64,6 +74,10 @@ class Console:
                     host, port = link.move(sysid)
                     return f"sysid {sysid} moved to {host}:{port} on {link.name}"
             return f"move: nobody else claims sysid {sysid}"
+        if command == "reboot" and self.reboot is not None and len(args) == 1:
+            if not args[0].isdigit():
+                return f"reboot: {args[0]!r} is not a sysid (1-255)"
+            return self.reboot(int(args[0]))
         return f"unknown command {' '.join([command, *args])!r}; {HELP}"
 
     def _udpin(self) -> list[UdpInLink]:

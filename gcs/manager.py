@@ -304,6 +304,7 @@ class Manager:
         #: that rejoined (names).
         self._rejoining: set[int] = set()
         self.rejoined: set[str] = set()
+        self._operator_out: list[Outgoing] = []  # one-shot commands the operator asked for
         #: The last control cycle, for the record, and how many there have been.
         self.cycle: Cycle | None = None
         self.cycles = 0
@@ -375,6 +376,9 @@ class Manager:
         if state is None:
             return []
         if msg.get_type() == "COMMAND_ACK":
+            if msg.command == mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
+                log.warning("%s (%d): reboot -> %s", state.name, state.sysid,
+                            _result_name(msg.result))  # fmt: skip
             self.commands.on_ack(state.sysid, msg, now)
         elif msg.get_type() == "STATUSTEXT" and msg.severity <= mavlink.MAV_SEVERITY_WARNING:
             log.info("%s (%d) says: %s", state.name, state.sysid, state.texts[-1][2])
@@ -572,7 +576,22 @@ class Manager:
         if self.phase == Phase.END:
             out += self._end(now, setpoint_due)
         out += self.commands.tick(now)
+        out += self._operator_out
+        self._operator_out = []
         return out
+
+    def request_reboot(self, sysid: int) -> str:
+        """The operator's ``reboot SYSID``: MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN to a disarmed
+        vehicle, sent once (re-sent, it could restart the vehicle again once back); the
+        answer is logged. An armed one is refused here (autopilots refuse it too:
+        ArduCopter SITL answers FAILED)."""
+        s = self.fleet.vehicles.get(sysid)
+        if s is None:
+            return f"reboot: sysid {sysid} is not a mission vehicle"
+        if s.armed:
+            return f"reboot: {s.name} ({sysid}) is armed; disarm it first"
+        self._operator_out.append((sysid, ap.reboot(sysid)))
+        return f"reboot sent to {s.name} ({sysid})"
 
     def _connect(self, now: float) -> None:
         missing = [s for s in self.fleet.vehicles.values() if s.heartbeat_at is None]

@@ -142,7 +142,7 @@ async def run_live(
         period = 1.0 / (mission.gcs.rate * TICKS_PER_SETPOINT)
         next_status = 0.0
         loop = asyncio.get_running_loop()
-        console = Console(opened, stop)
+        console = Console(opened, stop, core.manager.request_reboot)
         while not core.done and not stop.is_set():
             while commands is not None and not commands.empty():
                 console.handle(commands.get_nowait())

@@ -303,14 +303,90 @@ def run_gcs_dies(
     kind: str, mission: Path, speedup: float, workdir: Path, restart: float | None = None
 ) -> dict:
     """``gcs_dies`` in a process of its own; returns what it saw."""
+    return _in_own_process("gcs_dies", kind, mission, speedup, workdir, restart=restart)
+
+
+def _in_own_process(name: str, kind: str, mission: Path, speedup: float, workdir: Path,
+                    **kw) -> dict:  # fmt: skip
+    """``stacks.NAME(kind, mission, speedup, workdir, **kw)`` run by ``python -c`` (it may
+    enter a private network namespace, which is for good); returns its JSON result."""
     here = str(Path(__file__).parent)
+    extra = "".join(f", {k}={v!r}" for k, v in kw.items())
     code = (
         f"import json, sys; sys.path.insert(0, {here!r}); import stacks; "
         "from pathlib import Path; "
-        f"print(json.dumps(stacks.gcs_dies({kind!r}, Path({str(mission)!r}), {speedup!r}, "
-        f"Path({str(workdir)!r}), restart={restart!r})))"
+        f"print(json.dumps(stacks.{name}({kind!r}, Path({str(mission)!r}), {speedup!r}, "
+        f"Path({str(workdir)!r}){extra})))"
     )
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
-                          text=True, timeout=300)  # fmt: skip
+                          text=True, timeout=400)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def follower_reboots(kind: str, mission: Path, speedup: float, workdir: Path) -> dict:
+    """Fly ``mission`` on real ``kind`` vehicles; 6 s into the formation the follower's
+    instance (sysid 2, the mission's second vehicle) is power-cycled (killed and started
+    again: it comes back on the ground at its home, sending from a new UDP port); when
+    the GCS says sysid 2 is claimed from that new address, the operator types ``move 2``
+    on its console. Returns the GCS's exit status, summary, the tlog's figures and its log.
+    Run in a process of its own (``python -c``, as ``gcs_dies``)."""
+    import threading
+    import time
+
+    from flights import netns
+    from flights.fleets import make_fleet
+
+    if netns.can_unshare():
+        netns.enter_private_loopback()
+    m = load_mission(mission)
+    fleet = make_fleet(kind, m, mission, speedup=speedup, workdir=workdir,
+                       private_network=netns.can_unshare())  # fmt: skip
+    summary = workdir / "summary.json"
+    lines: list[str] = []
+    try:
+        links = fleet.start()
+        tlog = workdir / "gcs.tlog"
+        args = [sys.executable, "-m", "gcs", str(mission), "--speedup", f"{speedup:g}", "--quiet",
+                "--summary", str(summary), "--tlog", str(tlog)]  # fmt: skip
+        for link in links:
+            args += ["--listen", link]
+        gcs = subprocess.Popen(args, cwd=ROOT, stdin=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True)  # fmt: skip
+
+        formed = threading.Event()
+
+        def read():  # the GCS's log, as it comes
+            for line in gcs.stderr:
+                lines.append(line)
+                if "phase formation" in line:
+                    formed.set()
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        formed.wait(timeout=240)
+        time.sleep(6.0 / speedup)
+        # from this (long-lived) thread: a child's parent-death signal follows its thread
+        fleet.power_cycle(1)
+        seen = 0
+        while gcs.poll() is None:
+            new, seen = lines[seen:], len(lines)
+            if any("sysid 2 claimed from" in line for line in new):
+                gcs.stdin.write("move 2\n")
+                gcs.stdin.flush()
+            time.sleep(0.05)
+        reader.join(timeout=10)
+        gcs.wait(timeout=240)
+        return {
+            "status": gcs.returncode,
+            "summary": json.loads(summary.read_text()) if summary.exists() else None,
+            "figures": figures(tlog, m),
+            "log": "".join(lines)[-6000:],
+        }
+    finally:
+        fleet.stop()
+
+
+def run_follower_reboots(kind: str, mission: Path, speedup: float, workdir: Path) -> dict:
+    """``follower_reboots`` in a process of its own; returns what it saw."""
+    return _in_own_process("follower_reboots", kind, mission, speedup, workdir)

@@ -90,3 +90,25 @@ def test_the_operator_moves_a_claimed_sysid_and_nothing_else_does() -> None:
     assert "-> move: nobody else claims sysid 7" in err
     assert f"operator moved sysid 1 from 127.0.0.1:{a} to 127.0.0.1:{b}" in err
     assert "operator: stop" in err
+
+
+def test_the_operator_reboots_only_a_disarmed_mission_vehicle() -> None:
+    """``reboot SYSID``: the manager sends MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN once, to a
+    mission vehicle that is disarmed; an armed one, a stranger or a bad sysid is refused."""
+    import asyncio
+
+    from gcs.console import Console
+    from gcs.manager import Manager
+    from mission.loader import load_mission
+
+    manager = Manager(load_mission(Path(__file__).resolve().parent.parent / "mission"
+                                   / "pair_straight.yaml"))  # fmt: skip
+    console = Console([], asyncio.Event(), manager.request_reboot)
+    assert console.handle("reboot 2") == "reboot sent to follower (2)"
+    (sent,) = manager.tick(0.0)[-1:]
+    assert sent[0] == 2 and sent[1].command == mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN
+    assert not [m for _, m in manager.tick(0.1) if m.get_type() == "COMMAND_LONG"]  # once
+    manager.fleet.vehicles[1].base_mode = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert console.handle("reboot 1") == "reboot: leader (1) is armed; disarm it first"
+    assert console.handle("reboot 9") == "reboot: sysid 9 is not a mission vehicle"
+    assert console.handle("reboot x") == "reboot: 'x' is not a sysid (1-255)"

@@ -823,3 +823,26 @@ def test_nan_and_absurd_setpoints_and_params_never_raise(flavour):
     assert all(math.isfinite(x) for x in g.sim.vehicles.state[0])
     assert all(math.isfinite(p.value) for p in g.sim.autopilots[0].params.values())
     still_answers(g)
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_a_reboot_is_refused_armed_and_restarts_a_disarmed_vehicle_from_time_zero(flavour):
+    """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN (param1 1): FAILED while armed, as ArduCopter SITL
+    answers; disarmed, ACCEPTED, and the autopilot starts again: its clock from zero,
+    position estimate not ready yet, in its boot mode, its parameters kept."""
+    g = ready(flavour)
+    g.sim.autopilots[0].flight.armed = True
+    assert g.command(M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1).result == FAILED
+    g.sim.autopilots[0].flight.armed = False
+    before = dict(g.sim.autopilots[0].params)
+    boot_mode = g.sim.autopilots[0].initial_mode()
+    assert g.command(M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1).result == ACCEPTED
+    g.run(0.5)
+    ap = g.sim.autopilots[0]
+    assert not ap.estimate_ready and ap.mode == boot_mode and ap.params == before
+    attitude = mavlink.MAVLINK_MSG_ID_ATTITUDE
+    assert g.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, attitude, 100_000).result == ACCEPTED
+    g.run(0.3)
+    (*_, last) = g.messages("ATTITUDE", 0, g.t - 0.2)
+    assert last[2].time_boot_ms < 1000  # its clock started again
+    assert g.command(M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 2).result == UNSUPPORTED

@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 from stacks import (
     FOLLOW_PROFILE,
     PAPER,
@@ -36,6 +37,7 @@ from stacks import (
     fly,
     needs_arducopter,
     needs_px4,
+    run_follower_reboots,
     run_gcs_dies,
     variant,
 )
@@ -193,6 +195,33 @@ def test_arducopter_brakes_and_holds_in_guided_when_the_gcs_dies_and_a_new_gcs_a
     assert seen["modes"]["2"] == [GUIDED], seen
     assert seen["moved"]["2"] < 2.0 * 3.5 + 2.0, seen  # 2 m/s for 3 s and a 1.7 m stop
     assert_attached(seen["restarted"])
+
+
+@needs_arducopter
+def test_an_arducopter_follower_power_cycled_in_flight_is_brought_up_again_and_rejoins(
+    tmp_path,
+):
+    """The follower's SITL instance killed and started again 6 s into the formation (a
+    power cycle: it comes back on the ground at its home, its clock from zero, sending
+    from a new UDP port). The GCS refuses the new address until the operator types
+    ``move 2``, then sees the reboot, brings the follower up again (streams, GUIDED, arm,
+    takeoff) and it rejoins: in its slot again over the last leg, by the tlog."""
+    data = yaml.safe_load(PAIR.read_text())
+    data["leader"]["segments"] = [
+        {"type": "hold", "duration": 20, "label": "power cycle"},
+        {"type": "hold", "duration": 35, "label": "back up"},
+        {"type": "hold", "duration": 10, "label": "rejoined"},
+    ]
+    mission = tmp_path / "pair_hover.yaml"
+    mission.write_text(yaml.safe_dump(data))
+    seen = run_follower_reboots("arducopter-sitl", mission, 4, tmp_path)
+    summary, f = seen["summary"], seen["figures"]
+    assert summary is not None, seen["log"]
+    assert "operator moved sysid 2" in seen["log"] and "follower (2) rebooted" in seen["log"]
+    assert summary["rejoined"] == ["follower"] and summary["lost"] == [], seen["log"]
+    assert summary["phase"] == "done" and seen["status"] == 0, seen["log"]
+    last = f["phases"][-1]
+    assert last["label"] == "rejoined" and last["rms_all"] <= 0.3, last
 
 
 def assert_attached(run: dict, formed: bool = True) -> None:

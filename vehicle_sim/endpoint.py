@@ -130,6 +130,8 @@ class Endpoint:
         (vehicle_sim/environment.py); None: it reports the truth."""
         self.ap = autopilot
         self.noise = noise
+        #: Set by MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN; the simulator restarts the vehicle.
+        self.reboot_requested = False
         self.sysid = autopilot.sysid
         self.reference = reference
         self.epoch = epoch
@@ -537,7 +539,19 @@ class Endpoint:
         if command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self._queue_produced(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, t)
             return ACCEPTED
+        if command == mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
+            return self._reboot(p[0])
         return UNSUPPORTED
+
+    def _reboot(self, what: float) -> int:
+        """Param1 1: restart the autopilot, after the ACK (``reboot_requested``, which the
+        simulator acts on); refused while armed (ArduCopter SITL 4.7 answers FAILED)."""
+        if what != 1.0:
+            return UNSUPPORTED
+        if self.ap.armed:
+            return FAILED
+        self.reboot_requested = True
+        return ACCEPTED
 
     def _takeoff_altitude(self, p7: float) -> float:
         """Takeoff altitude above home, m: ArduCopter takes it relative, PX4 AMSL (NaN: default)."""

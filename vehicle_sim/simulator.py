@@ -130,6 +130,9 @@ class Simulator:
 
     def step_frame(self) -> list[tuple[int, bytes]]:
         """One 10 ms frame: autopilots, wind, physics, telemetry (what reaches the link now)."""
+        for i, ep in enumerate(self.endpoints):
+            if ep.reboot_requested:  # asked for over MAVLink, and acknowledged
+                self.reboot(i)
         t_next = (self._frames + 1) * FRAME_DT
         for i, ap in enumerate(self.autopilots):
             ap.update(self.t - self.boot_at[i], FRAME_DT)
