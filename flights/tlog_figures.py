@@ -102,6 +102,11 @@ def read_tlog(path: str | Path, sysids: list[int], followers: list[int], gcs_sys
     # starts (or the first after it)
     reported: dict[int, tuple[float, float, float]] = {}
     homes: dict[int, tuple[float, float, float]] = {}
+    # after a reboot (time_boot_ms back by more than 5 s) the first origin reported since
+    # (its EKF may have set a new one; _place_samples keeps only the newest boot's samples),
+    # else the one before
+    before: dict[int, tuple[dict, dict]] = {}
+    booted: dict[int, float] = {}
     t0 = None
     start = None
     types = ["LOCAL_POSITION_NED", "GPS_GLOBAL_ORIGIN", "HOME_POSITION", "ATTITUDE",
@@ -131,6 +136,13 @@ def read_tlog(path: str | Path, sysids: list[int], followers: list[int], gcs_sys
             continue
         tr = tracks[src]
         if kind == "LOCAL_POSITION_NED":
+            boot = msg.time_boot_ms / 1000.0
+            if src in booted and boot < booted[src] - 5.0:
+                before[src] = (
+                    {src: reported.pop(src)} if src in reported else {},
+                    {src: homes.pop(src)} if src in homes else {},
+                )
+            booted[src] = boot
             raw[src].append(
                 (stamp - t0, msg.time_boot_ms / 1000.0, (msg.x, msg.y, msg.z),
                  (msg.vx, msg.vy, msg.vz))
@@ -145,6 +157,10 @@ def read_tlog(path: str | Path, sysids: list[int], followers: list[int], gcs_sys
             homes[src] = (lat + dlat, lon + dlon, msg.altitude * 1e-3 + msg.z)
         elif kind == "ATTITUDE":
             tr.yaw.append((stamp - t0, msg.yaw))
+    for sysid, (old_reported, old_homes) in before.items():
+        for now, old in ((reported, old_reported), (homes, old_homes)):
+            if sysid not in now and sysid in old:
+                now[sysid] = old[sysid]
     for sysid, rows in raw.items():
         _place_samples(tracks[sysid], rows)
         tr = tracks[sysid]

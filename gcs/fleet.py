@@ -234,6 +234,10 @@ class Fleet:
             s.boot_time = s.clock_offset = None  # the vehicle rebooted
             s.position_filter.reset()
             s.reboots += 1
+            if s.vehicle.origin is None:
+                # its EKF may have set a new origin: not placed until that one is known
+                s.origin = s.home = s.origin_offset = None
+                s.origin_reported = False
         if s.boot_time is not None and boot <= s.boot_time:
             s.out_of_order += 1
             return True  # a duplicate or reordered sample: keep the newer one

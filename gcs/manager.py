@@ -859,6 +859,7 @@ class Manager:
         out: list[Outgoing] = []
         for s in self.fleet.vehicles.values():
             task = self.tasks[s.sysid]
+            self._request_origin(s, task, now)  # a rebooted vehicle's origin, afresh
             # heard, but no positions: a rebooted autopilot has forgotten its streams
             # (ArduCopter then sends HEARTBEAT only); the next one shows its new time
             heard_only = s.heard(now) and not s.fresh(now, self.gcs.stale_timeout)
@@ -874,7 +875,6 @@ class Manager:
                 self._follower_out.pop(f.sysid, None)
             if f.sysid not in self._rejoining:
                 continue
-            self._request_origin(f, task, now)
             self._sequence(f, task, now)
             if setpoint_due and task.target is not None:
                 out.append((f.sysid, ap.position_setpoint(f.sysid, self._ms(now), task.target)))

@@ -549,6 +549,24 @@ def test_a_reboot_resets_the_vehicle_clock_and_is_accepted() -> None:
     np.testing.assert_allclose(state.local_pos, (3, 0, 0))
 
 
+def test_a_reboot_forgets_the_origin_until_the_new_one_is_reported() -> None:
+    """A rebooted EKF may set its origin somewhere else (PX4 SIH: far enough to misplace a
+    follower by half a metre): after a reboot the vehicle is not placed in the common
+    frame until its GPS_GLOBAL_ORIGIN comes again; a mission override is kept."""
+    fleet = Fleet(make_mission(origins=(None, (1.0, 2.0, 0.0), None)))
+    for sysid in (2, 3):
+        fleet.handle(wire(gps_origin(REF), sysid), now=1.0)
+        fleet.handle(wire(local_position(600_000, (5, 0, -3)), sysid), now=100.0)
+        fleet.handle(wire(local_position(2_000, (0, 0, 0)), sysid), now=130.0)  # rebooted
+    overridden, reported = fleet.vehicles[2], fleet.vehicles[3]
+    assert overridden.common_pos is not None  # the mission's origin stands
+    assert reported.common_pos is None and not reported.origin_reported
+    assert not reported.fresh(130.0, 0.5)
+    moved = Geodetic(*geo.geodetic_of(REF, np.array([0.5, 0.0, 0.0])))
+    fleet.handle(wire(gps_origin(moved), 3), now=130.2)
+    np.testing.assert_allclose(reported.common_pos, snapped(REF, (0.5, 0, 0)), atol=0.02)
+
+
 def test_leader_and_followers_follow_the_mission() -> None:
     fleet = Fleet(make_mission())
     assert fleet.leader.sysid == 1

@@ -197,31 +197,44 @@ def test_arducopter_brakes_and_holds_in_guided_when_the_gcs_dies_and_a_new_gcs_a
     assert_attached(seen["restarted"])
 
 
-@needs_arducopter
-def test_an_arducopter_follower_power_cycled_in_flight_is_brought_up_again_and_rejoins(
-    tmp_path,
+@pytest.mark.parametrize(
+    ("kind", "speedup", "bound"),
+    [
+        pytest.param("arducopter-sitl", 4, 0.3, marks=needs_arducopter),
+        # PX4 SIH's estimator floor (README): measured 0.71 m over the last leg; slow, to
+        # keep the default run near 10 minutes
+        pytest.param("px4-sih", 2, 1.0, marks=[needs_px4, pytest.mark.slow]),
+    ],
+)
+def test_a_follower_power_cycled_in_flight_is_brought_up_again_and_rejoins(
+    tmp_path, kind, speedup, bound
 ):
     """The follower's SITL instance killed and started again 6 s into the formation (a
-    power cycle: it comes back on the ground at its home, its clock from zero, sending
-    from a new UDP port). The GCS refuses the new address until the operator types
-    ``move 2``, then sees the reboot, brings the follower up again (streams, GUIDED, arm,
-    takeoff) and it rejoins: in its slot again over the last leg, by the tlog."""
+    power cycle: it comes back on the ground at its home, its clock from zero, its EKF
+    origin set afresh). ArduCopter sends from a new UDP port, which the GCS refuses until
+    the operator types ``move 2``. The GCS sees the reboot, takes its new origin, brings
+    it up again (streams, mode, arm, takeoff) and it rejoins: back in its slot over the
+    last leg, by the tlog (whose figures take the new origin too)."""
     data = yaml.safe_load(PAIR.read_text())
     data["leader"]["segments"] = [
         {"type": "hold", "duration": 20, "label": "power cycle"},
-        {"type": "hold", "duration": 35, "label": "back up"},
+        {"type": "hold", "duration": 35 if kind == "arducopter-sitl" else 40, "label": "back up"},
         {"type": "hold", "duration": 10, "label": "rejoined"},
     ]
     mission = tmp_path / "pair_hover.yaml"
     mission.write_text(yaml.safe_dump(data))
-    seen = run_follower_reboots("arducopter-sitl", mission, 4, tmp_path)
+    seen = run_follower_reboots(kind, mission, speedup, tmp_path)
     summary, f = seen["summary"], seen["figures"]
     assert summary is not None, seen["log"]
-    assert "operator moved sysid 2" in seen["log"] and "follower (2) rebooted" in seen["log"]
+    assert "follower (2) rebooted" in seen["log"]
+    if kind == "arducopter-sitl":
+        assert "operator moved sysid 2" in seen["log"]
     assert summary["rejoined"] == ["follower"] and summary["lost"] == [], seen["log"]
     assert summary["phase"] == "done" and seen["status"] == 0, seen["log"]
     last = f["phases"][-1]
-    assert last["label"] == "rejoined" and last["rms_all"] <= 0.3, last
+    assert last["label"] == "rejoined" and last["rms_all"] <= bound, last
+    mine = next(p for p in summary["formation"]["phases"] if p["label"] == "rejoined")
+    assert abs(mine["rms_all"] - last["rms_all"]) <= 0.1, (mine, last)  # the same origin
 
 
 def assert_attached(run: dict, formed: bool = True) -> None:
