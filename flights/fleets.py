@@ -67,7 +67,7 @@ def arducopter_wind(wind: Wind) -> dict[str, float]:
     turbulence's standard deviation; it is filtered noise, not Dryden's slow gusts), and
     the same wind at every height (SIM_WIND_T 1: the default profile gives almost none
     near the ground)."""
-    if wind.speed == 0.0 and wind.gusts == 0.0:
+    if wind.still:
         return {}
     return {
         "SIM_WIND_SPD": wind.speed,
@@ -316,7 +316,7 @@ class Px4Fleet(Fleet):
 
     def start(self) -> list[str]:
         binary = find_px4()
-        if self.wind.speed > 0.0 or self.wind.gusts > 0.0:
+        if not self.wind.still:
             print("fly: PX4 SIH has no wind model: the wind is not flown", file=sys.stderr)
         etc = binary.parent.parent / "etc"
         bindir = self._module_links(binary)

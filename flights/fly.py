@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import math
 import os
 import shutil
 import signal
@@ -31,7 +30,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 from flights import netns
@@ -171,13 +169,7 @@ def wind_of(args: argparse.Namespace, mission: Mission) -> Wind | None:
     """The mission's wind with what the command line gives instead (None: nothing given)."""
     if args.wind is None and args.wind_dir is None and args.turbulence is None:
         return None
-    w = mission.environment.wind
-    return replace(
-        w,
-        speed=w.speed if args.wind is None else args.wind,
-        direction=w.direction if args.wind_dir is None else math.radians(args.wind_dir),
-        gusts=w.gusts if args.turbulence is None else args.turbulence,
-    )
+    return mission.environment.wind.replaced(args.wind, args.wind_dir, args.turbulence)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -105,7 +105,8 @@ def read_tlog(path: str | Path, sysids: list[int], followers: list[int], gcs_sys
     # after a reboot (time_boot_ms back by more than 5 s) the first origin reported since
     # (its EKF may have set a new one; _place_samples keeps only the newest boot's samples),
     # else the one before
-    before: dict[int, tuple[dict, dict]] = {}
+    reported_before: dict[int, tuple[float, float, float]] = {}
+    homes_before: dict[int, tuple[float, float, float]] = {}
     booted: dict[int, float] = {}
     t0 = None
     start = None
@@ -138,10 +139,9 @@ def read_tlog(path: str | Path, sysids: list[int], followers: list[int], gcs_sys
         if kind == "LOCAL_POSITION_NED":
             boot = msg.time_boot_ms / 1000.0
             if src in booted and boot < booted[src] - 5.0:
-                before[src] = (
-                    {src: reported.pop(src)} if src in reported else {},
-                    {src: homes.pop(src)} if src in homes else {},
-                )
+                for now, old in ((reported, reported_before), (homes, homes_before)):
+                    if src in now:
+                        old[src] = now.pop(src)
             booted[src] = boot
             raw[src].append(
                 (stamp - t0, msg.time_boot_ms / 1000.0, (msg.x, msg.y, msg.z),
@@ -157,10 +157,9 @@ def read_tlog(path: str | Path, sysids: list[int], followers: list[int], gcs_sys
             homes[src] = (lat + dlat, lon + dlon, msg.altitude * 1e-3 + msg.z)
         elif kind == "ATTITUDE":
             tr.yaw.append((stamp - t0, msg.yaw))
-    for sysid, (old_reported, old_homes) in before.items():
-        for now, old in ((reported, old_reported), (homes, old_homes)):
-            if sysid not in now and sysid in old:
-                now[sysid] = old[sysid]
+    for now, old in ((reported, reported_before), (homes, homes_before)):
+        for sysid, origin in old.items():
+            now.setdefault(sysid, origin)
     for sysid, rows in raw.items():
         _place_samples(tracks[sysid], rows)
         tr = tracks[sysid]
@@ -218,10 +217,12 @@ def _offset(reference: tuple[float, float, float], origin: tuple[float, float, f
     return np.array([dn, de, reference[2] - origin[2]])
 
 
-def _interp(t: np.ndarray, tr: Track, values: np.ndarray) -> np.ndarray:
+def interp(t: np.ndarray, times: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``values`` (T', K) taken at ``times`` (T',) interpolated at ``t`` (T,), column by
+    column; NaN outside."""
     out = np.empty((len(t), values.shape[1]))
     for k in range(values.shape[1]):
-        out[:, k] = np.interp(t, tr.t, values[:, k], left=math.nan, right=math.nan)
+        out[:, k] = np.interp(t, times, values[:, k], left=math.nan, right=math.nan)
     return out
 
 
@@ -265,8 +266,8 @@ def figures(
     vels = {}
     for v in mission.vehicles:
         tr = log.tracks[v.sysid]
-        common[v.sysid] = _interp(t, tr, tr.pos) + _offset(ref, tr.origin)
-        vels[v.sysid] = _interp(t, tr, tr.vel)
+        common[v.sysid] = interp(t, tr.t, tr.pos) + _offset(ref, tr.origin)
+        vels[v.sysid] = interp(t, tr.t, tr.vel)
     yaw = [y for (ty, y) in log.tracks[leader_v.sysid].yaw if ty <= t[0]]
     out = track_figures(
         t - start, common, vels, yaw[-1] if yaw else mission.leader.heading, mission,

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from flights.tlog_figures import GRID_RATE, track_figures
+from flights.tlog_figures import GRID_RATE, interp, track_figures
 from mission.model import Mission
 
 
@@ -51,14 +51,8 @@ class TruthRecorder:
         grid = self.start + rel
         common, vels = {}, {}
         for j, sysid in enumerate(self.sysids):
-            common[sysid] = _interp(grid, t, pos[:, j])
-            vels[sysid] = _interp(grid, t, vel[:, j])
+            common[sysid] = interp(grid, t, pos[:, j])
+            vels[sysid] = interp(grid, t, vel[:, j])
         out = track_figures(rel, common, vels, self.heading, mission)
         out["formation_start"] = self.start
         return out
-
-
-def _interp(grid: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarray:
-    return np.stack(
-        [np.interp(grid, t, values[:, k], left=np.nan, right=np.nan) for k in range(3)], axis=1
-    )

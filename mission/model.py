@@ -17,7 +17,7 @@ Frames:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from mission.geo import Geodetic
@@ -226,6 +226,21 @@ class Wind:
     #: gusts); "per_vehicle": independent gusts at every vehicle.
     gust_field: str = "frozen"
 
+    @property
+    def still(self) -> bool:
+        """No wind and no gusts."""
+        return self.speed == 0.0 and self.gusts == 0.0
+
+    def replaced(self, speed: float | None, from_deg: float | None, gusts: float | None) -> Wind:
+        """This wind with each part given (not None) instead: a command line's override
+        (``from_deg``: degrees it blows from)."""
+        return replace(
+            self,
+            speed=self.speed if speed is None else speed,
+            direction=self.direction if from_deg is None else math.radians(from_deg % 360.0),
+            gusts=self.gusts if gusts is None else gusts,
+        )
+
 
 @dataclass(frozen=True)
 class Noise:
@@ -259,8 +274,7 @@ class Environment:
     def calm(self) -> bool:
         """Whether nothing is disturbed (the simulator then skips it all)."""
         return (
-            self.wind.speed == 0.0
-            and self.wind.gusts == 0.0
+            self.wind.still
             and self.noise.position == 0.0
             and self.noise.velocity == 0.0
             and self.latency == 0.0

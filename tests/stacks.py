@@ -189,6 +189,28 @@ def assert_agrees_with_the_tlog(
             assert abs(p[key] - theirs[key]) <= tol, (theirs["label"], key, p, theirs)
 
 
+def _real_fleet(kind: str, mission: Path, speedup: float, workdir: Path):
+    """The mission's ``kind`` fleet, not started; in a private network namespace as root
+    (which this process then stays in)."""
+    from flights import netns
+    from flights.fleets import make_fleet
+
+    private = netns.can_unshare()
+    if private:
+        netns.enter_private_loopback()
+    return make_fleet(kind, load_mission(mission), mission, speedup=speedup, workdir=workdir,
+                      private_network=private)  # fmt: skip
+
+
+def gcs_command(mission: Path, links: list[str], speedup: float, *extra: str) -> list[str]:
+    """``python -m gcs MISSION --speedup K --quiet EXTRA --listen LINK...``."""
+    args = [sys.executable, "-m", "gcs", str(mission), "--speedup", f"{speedup:g}", "--quiet",
+            *extra]  # fmt: skip
+    for link in links:
+        args += ["--listen", link]
+    return args
+
+
 def gcs_dies(
     kind: str,
     mission: Path,
@@ -210,22 +232,14 @@ def gcs_dies(
 
     import numpy as np
 
-    from flights import netns
-    from flights.fleets import make_fleet
     from mission.connection import parse_connection
     from mission.wire import FrameDecoder
 
-    if netns.can_unshare():
-        netns.enter_private_loopback()
-    m = load_mission(mission)
-    fleet = make_fleet(kind, m, mission, speedup=speedup, workdir=workdir,
-                       private_network=netns.can_unshare())  # fmt: skip
+    fleet = _real_fleet(kind, mission, speedup, workdir)
     try:
         links = fleet.start()
-        args = [sys.executable, "-m", "gcs", str(mission), "--speedup", f"{speedup:g}", "--quiet"]
-        for link in links:
-            args += ["--listen", link]
-        gcs = subprocess.Popen(args, cwd=ROOT, stderr=subprocess.PIPE, text=True)
+        gcs = subprocess.Popen(gcs_command(mission, links, speedup), cwd=ROOT,
+                               stderr=subprocess.PIPE, text=True)  # fmt: skip
         for line in gcs.stderr:
             if "phase formation" in line:
                 break
@@ -280,11 +294,8 @@ def _restart_gcs(mission: Path, links: list[str], speedup: float, duration: floa
     from pymavlink import mavutil
 
     summary, tlog = workdir / "restart-summary.json", workdir / "restart.tlog"
-    args = [sys.executable, "-m", "gcs", str(mission), "--speedup", f"{speedup:g}", "--quiet",
-            "--duration", f"{duration:g}", "--summary", str(summary),
-            "--tlog", str(tlog)]  # fmt: skip
-    for link in links:
-        args += ["--listen", link]
+    args = gcs_command(mission, links, speedup, "--duration", f"{duration:g}",
+                       "--summary", str(summary), "--tlog", str(tlog))  # fmt: skip
     proc = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=240)
     heights: dict[str, list[float]] = {}
     log = mavutil.mavlink_connection(str(tlog))
@@ -334,23 +345,13 @@ def follower_reboots(kind: str, mission: Path, speedup: float, workdir: Path) ->
     import threading
     import time
 
-    from flights import netns
-    from flights.fleets import make_fleet
-
-    if netns.can_unshare():
-        netns.enter_private_loopback()
-    m = load_mission(mission)
-    fleet = make_fleet(kind, m, mission, speedup=speedup, workdir=workdir,
-                       private_network=netns.can_unshare())  # fmt: skip
+    fleet = _real_fleet(kind, mission, speedup, workdir)
     summary = workdir / "summary.json"
     lines: list[str] = []
     try:
         links = fleet.start()
         tlog = workdir / "gcs.tlog"
-        args = [sys.executable, "-m", "gcs", str(mission), "--speedup", f"{speedup:g}", "--quiet",
-                "--summary", str(summary), "--tlog", str(tlog)]  # fmt: skip
-        for link in links:
-            args += ["--listen", link]
+        args = gcs_command(mission, links, speedup, "--summary", str(summary), "--tlog", str(tlog))
         gcs = subprocess.Popen(args, cwd=ROOT, stdin=subprocess.PIPE, stderr=subprocess.PIPE,
                                text=True)  # fmt: skip
 
@@ -380,7 +381,7 @@ def follower_reboots(kind: str, mission: Path, speedup: float, workdir: Path) ->
         return {
             "status": gcs.returncode,
             "summary": json.loads(summary.read_text()) if summary.exists() else None,
-            "figures": figures(tlog, m),
+            "figures": figures(tlog, fleet.mission),
             "log": "".join(lines)[-6000:],
         }
     finally:

@@ -34,7 +34,6 @@ if __name__ == "__main__":  # before the heavy imports below, which take a while
 
 import argparse  # noqa: E402
 import asyncio  # noqa: E402
-import math  # noqa: E402
 import time  # noqa: E402
 from dataclasses import replace  # noqa: E402
 
@@ -223,16 +222,10 @@ def main(argv: list[str] | None = None) -> int:
 
 def _with_wind(env: Environment, args: argparse.Namespace) -> Environment:
     """``env`` with the wind the command line gives instead (each flag replaces its part)."""
-    w = env.wind
     for flag, value, hi in (("--wind", args.wind, 20.0), ("--gusts", args.gusts, 10.0)):
         if value is not None and not 0.0 <= value <= hi:
             raise ValueError(f"{flag} must be 0..{hi:g} m/s, got {value:g}")
-    wind = replace(
-        w,
-        speed=w.speed if args.wind is None else args.wind,
-        direction=w.direction if args.wind_dir is None else math.radians(args.wind_dir % 360.0),
-        gusts=w.gusts if args.gusts is None else args.gusts,
-    )
+    wind = env.wind.replaced(args.wind, args.wind_dir, args.gusts)
     return replace(env, wind=wind)
 
 

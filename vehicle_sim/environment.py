@@ -231,7 +231,7 @@ class LinkImpairment:
 
 def atmosphere(env: Environment, n: int, dt: float) -> Air | None:
     """The ``Air`` of ``env`` for ``n`` vehicles, None in still air."""
-    if env.wind.speed == 0.0 and env.wind.gusts == 0.0:
+    if env.wind.still:
         return None
     return Air(n, env.wind, dt, env.seed)
 
