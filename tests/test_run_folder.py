@@ -96,14 +96,16 @@ def check_agreement(folder: Path) -> None:
     followers = [r for r in table if r["role"] == "follower" and r["error"] != ""]
     assert len(followers) > 200
     # 1. every control cycle sends each follower one setpoint and writes one row: the
-    #    CSV's commands are a contiguous run of the setpoints the tlog shows were sent
+    #    CSV's commands are a contiguous run of the setpoints the tlog shows were sent.
+    #    Between slow leader samples the GCS re-sends the last setpoint unchanged (its
+    #    keep-alive, gcs/manager.py), which writes no row: repeats are one setpoint
     for f in mission.followers:
-        cmds = [
+        cmds = _distinct([
             np.array([float(r["cmd_north"]), float(r["cmd_east"]), float(r["cmd_down"])])
             for r in followers
             if int(r["sysid"]) == f.sysid
-        ]
-        seq = sent[f.sysid]
+        ])  # fmt: skip
+        seq = _distinct(sent[f.sysid])
         start = next(k for k, v in enumerate(seq) if np.allclose(v, cmds[0], atol=1e-4))
         got = np.array(seq[start : start + len(cmds)])
         assert np.allclose(got, np.array(cmds), atol=1e-4)  # CSV keeps 4 decimals
@@ -139,6 +141,15 @@ def check_agreement(folder: Path) -> None:
     for a, b in zip(again["phases"], metrics["phases"], strict=True):
         assert a["label"] == b["label"]
         assert a["rms_all"] == pytest.approx(b["rms_all"], rel=1e-3, abs=1e-4)
+
+
+def _distinct(vectors: list[np.ndarray]) -> list[np.ndarray]:
+    """``vectors`` with each run of repeats (to 1e-4, the CSV's decimals) kept once."""
+    out: list[np.ndarray] = []
+    for v in vectors:
+        if not out or not np.allclose(v, out[-1], atol=1e-4):
+            out.append(v)
+    return out
 
 
 def test_offline_run_folder_has_every_file(offline_run):
