@@ -24,6 +24,8 @@ only:
   the start, its heading), smoothed with the mission's ``course_tau``, less and
   less as the leader slows to the freeze speed, forwards and backwards (see
   ``_course``); slot i at p_L + R(ψ) s_i, slot down added to the leader's;
+  with the mission's ``formation.reassign`` each instant's optimal matching of
+  followers to slots (``_assigned``);
 * **the formation phase**: from the first velocity setpoint the GCS sent to a
   follower to the end of the leader profile, cut into the profile's segments.
 
@@ -42,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 from pymavlink import mavutil
+from scipy.optimize import linear_sum_assignment
 
 from mission.model import Mission
 from mission.profile import LeaderProfile
@@ -81,6 +84,8 @@ class Track:
     yaw: list[tuple[float, float]] = field(default_factory=list)  # (received t, rad)
     #: Largest correction of a sample's instant over its arrival time, s.
     max_delay: float = 0.0
+    #: Its 99th percentile, s (a loaded machine's one stall shows in the largest only).
+    p99_delay: float = 0.0
 
 
 @dataclass
@@ -207,7 +212,9 @@ def _place_samples(tr: Track, rows: list) -> None:
         envelope[k] = lag[window[0]]
     tr.t = boot + envelope
     tr.pos, tr.vel = pos, vel
-    tr.max_delay = float(np.max(recv - tr.t))
+    delay = recv - tr.t
+    tr.max_delay = float(np.max(delay))
+    tr.p99_delay = float(np.quantile(delay, 0.99))
 
 
 def _offset(reference: tuple[float, float, float], origin: tuple[float, float, float]):
@@ -275,6 +282,7 @@ def figures(
     )  # fmt: skip
     out["formation_start"] = start
     out["max_sample_delay"] = max(tr.max_delay for tr in log.tracks.values())
+    out["p99_sample_delay"] = max(tr.p99_delay for tr in log.tracks.values())
     out["origin_sources"] = {v.name: log.tracks[v.sysid].origin_source for v in mission.vehicles}
     return out
 
@@ -295,7 +303,7 @@ def track_figures(
     the common frame, NED m, and ``vels[sysid]`` (T, 3) velocities, NED m/s (NaN
     where unknown); ``heading`` the leader's yaw as the phase starts, rad (its frame
     until its course is trusted). Returns the keys of :func:`figures` but
-    ``max_sample_delay`` and ``origin_sources``.
+    ``max_sample_delay``, ``p99_sample_delay`` and ``origin_sources``.
     """
     leader_v = mission.leader_vehicle
     followers = list(mission.followers)
@@ -304,12 +312,14 @@ def track_figures(
     course = _course(len(rel), lvel, heading, mission)
     slots = np.array([v.slot for v in followers], dtype=float)
     c, s = np.cos(course), np.sin(course)
-    err = np.full((len(rel), len(followers)), math.nan)
-    for i, v in enumerate(followers):
-        f, r, d = slots[i]
-        slot = np.stack([lpos[:, 0] + c * f - s * r, lpos[:, 1] + s * f + c * r,
-                         lpos[:, 2] + d], axis=1)  # fmt: skip
-        err[:, i] = np.linalg.norm(slot - common[v.sysid], axis=1)
+    where = np.stack([common[v.sysid] for v in followers], axis=1)  # (T, M, 3)
+    targets = np.empty_like(where)
+    for i, (f, r, d) in enumerate(slots):
+        targets[:, i] = np.stack([lpos[:, 0] + c * f - s * r, lpos[:, 1] + s * f + c * r,
+                                  lpos[:, 2] + d], axis=1)  # fmt: skip
+    if mission.formation.reassign:
+        targets = _assigned(where, targets)
+    err = np.linalg.norm(targets - where, axis=2)
     formed = _time_to_form(rel, err, tolerance, hold)
     after = rel >= formed if formed is not None else np.zeros(len(rel), dtype=bool)
     names = [v.name for v in mission.vehicles]
@@ -358,6 +368,21 @@ def track_figures(
     }
 
 
+def _assigned(where: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """``targets`` (T, M, 3) reordered at each instant so that follower i's is the slot
+    the optimal assignment (least sum of horizontal distances) gives it then: with
+    ``formation.reassign`` the slots are anyone's, and a formation is formed when every
+    slot has a follower in it. (The GCS hands them out at assembly and after a
+    reversal, gcs/safety.py; once formed the two agree.)"""
+    out = targets.copy()
+    for k in range(len(where)):
+        if np.all(np.isfinite(where[k])) and np.all(np.isfinite(targets[k])):
+            cost = np.linalg.norm(where[k, :, None, :2] - targets[k, None, :, :2], axis=2)
+            rows, cols = linear_sum_assignment(cost)
+            out[k, rows] = targets[k, cols]
+    return out
+
+
 def _course(count: int, lvel: np.ndarray, heading: float, mission: Mission) -> np.ndarray:
     """The leader's course on the grid, as the mission defines the formation's frame.
 
@@ -389,13 +414,15 @@ def _course(count: int, lvel: np.ndarray, heading: float, mission: Mission) -> n
         now = speed[k] >= p.course_freeze_speed if was else speed[k] > p.course_trust_speed
         if now:
             turn = _wrap(measured[k] - psi)
-            psi += turn * gain[k]
+            flip = p.reassign and abs(turn) >= p.reassign_turn and speed[k] > p.course_trust_speed
+            psi += turn if flip else turn * gain[k]
         forward[k] = psi
         trusted[k] = was = now
     course = forward.copy()
     for k in range(count - 2, -1, -1):
-        if trusted[k] and trusted[k + 1]:
-            course[k] = course[k + 1] + _wrap(forward[k] - course[k + 1]) * gain[k]
+        back = _wrap(forward[k] - course[k + 1])
+        if trusted[k] and trusted[k + 1] and not (p.reassign and abs(back) >= p.reassign_turn):
+            course[k] = course[k + 1] + back * gain[k]
     return course
 
 

@@ -30,7 +30,10 @@ slot (forward, right) of follower i (DESIGN.md, "The formation law"):
 6. the course is trusted above ``course_trust_speed`` and frozen below
    ``course_freeze_speed`` (hysteresis); at start it is the leader's yaw; the
    formation's frame follows it at most ``course_max_rate`` (a hand-flown
-   leader can reverse at once, which would jump every slot across), filtered
+   leader can reverse at once, which would jump every slot across) — except,
+   with ``reassign``, a turn of ``reassign_turn`` or more at a speed above the
+   trust speed (a reversal), taken at once as the slots are handed to the
+   nearest followers (gcs/safety.py); filtered
    with ``course_tau``, and less and less as the leader slows towards the
    freeze speed (:func:`course_weight`), where its velocity's direction is
    mostly noise or wind; speeds here are the leader's filtered
@@ -178,7 +181,7 @@ def _along_arc(
     return new_pos, new_vel
 
 
-def _slots(leader_pos: np.ndarray, r: np.ndarray, slots: np.ndarray) -> np.ndarray:
+def slot_positions(leader_pos: np.ndarray, r: np.ndarray, slots: np.ndarray) -> np.ndarray:
     """Expected positions p_i* = p_L + R s_i (horizontal), z_L + slot down, (M, 3)."""
     out = np.empty((len(slots), 3))
     out[:, :2] = leader_pos[:2] + slots[:, :2] @ r.T
@@ -238,8 +241,19 @@ def _update_course(
     elif not trusted and speed > p.course_trust_speed:
         trusted = True
     course, rate, rate_acc = st.course, st.course_rate, st.course_accel
-    if trusted:
-        turn = wrap(math.atan2(v[1], v[0]) - st.course)
+    measured = wrap(math.atan2(v[1], v[0]) - st.course)
+    if (
+        trusted
+        and p.reassign
+        and abs(measured) >= p.reassign_turn
+        and min(speed, measured_speed) > p.course_trust_speed
+    ):
+        # a reversal: the frame flips at once (sweeping it round at course_max_rate would
+        # drag every slot through the others); the manager hands the slots to the nearest
+        # followers, so the left ones stay left
+        course, rate, rate_acc = wrap(st.course + measured), 0.0, 0.0
+    elif trusted:
+        turn = measured
         if dt > 0:  # the first trusted sample too: a noisy direction must not jump the slots
             weight = course_weight(p, speed)
             # the plan's course rate is known; an estimated one is trusted as the course is
@@ -322,7 +336,7 @@ def step(
     rate_now = st.course_rate + st.course_accel * age
     course = wrap(st.course + st.course_rate * age + 0.5 * st.course_accel * age * age)
     lpos, lvel = _along_arc(lpos, lvel, st.course_rate, age)
-    slot_pos = _slots(lpos, rotation(course), slots)  # p_i* = p_L + R s_i, now
+    slot_pos = slot_positions(lpos, rotation(course), slots)  # p_i* = p_L + R s_i, now
     # leader prediction over the known lag (item 7); without it the same as now
     acc_l = st.leader_acc
     tau = p.lead_time
@@ -331,7 +345,7 @@ def step(
     lp = lpos + lvel * tau + 0.5 * acc_l * tau * tau
     lv = lvel + acc_l * tau
     r = rotation(psi)
-    aim = _slots(lp, r, slots) if tau > 0 else slot_pos
+    aim = slot_positions(lp, r, slots) if tau > 0 else slot_pos
     ahead = pos[:, :2] + vel[:, :2] * tau
     err = (aim[:, :2] - ahead) @ r  # e_i = Rᵀ (p_i* − p_i), rows
     err[~fresh] = 0.0

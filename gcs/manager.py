@@ -53,13 +53,13 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 
 import numpy as np
 
 from gcs import autopilots as ap
-from gcs import drag, formation
+from gcs import drag, formation, safety
 from gcs.fleet import Fleet, VehicleState
 from gcs.metrics import FlightMetrics
 from mission.model import Mission
@@ -291,6 +291,21 @@ class Manager:
         self._last_cycle = -math.inf
         self._leader_stale = False
         self._coasting = False  # flying the followers on a stale leader's script
+        #: which slot each follower flies (row of self.slots), and the course then
+        self._slot_of = np.arange(len(self.followers))
+        self._assigned_course: float | None = None
+        self.reassignments = 0
+        #: cycles in which the safety filter changed a command, and per follower
+        self.avoiding_cycles = 0
+        self.avoided = np.zeros(len(self.followers), dtype=int)
+        f = mission.formation
+        self._limits = safety.Limits(
+            separation=f.min_separation + f.separation_margin,
+            horizon=f.avoid_horizon,
+            reach=f.avoid_range,
+            reaction=f.response_time,
+            brake=f.approach_accel,
+        )
         self._leader_cmd = np.full(3, math.nan)  # last velocity sent to a scripted leader
         self._leader_start: np.ndarray | None = None  # its local position at formation start
         self._follower_out: dict[int, Message] = {}
@@ -467,13 +482,15 @@ class Manager:
                 leader.yaw,
                 _age(leader, now),
             )
+        slots = self._assigned_slots(pos, coast)
         cmd, self.law_state = formation.step(
             self.params,
             self.law_state,
             coast,
-            formation.Followers(pos, vel, self.slots, fresh),
+            formation.Followers(pos, vel, slots, fresh),
             self._plan(now),
         )
+        cmd = self._keep_apart(cmd, pos, vel, coast)
         self.last_command = cmd
         # a saturated command carries no acceleration: no drag to hold either
         held = cmd.valid & ~cmd.saturated
@@ -498,6 +515,69 @@ class Manager:
         vel[np.isnan(pos[:, 0])] = math.nan
         self._record_cycle(now, cmd, errors, pos, vel)
         return out
+
+    def _assigned_slots(self, pos: np.ndarray, leader: formation.Leader) -> np.ndarray:
+        """The slots (M, 3) the followers fly, in follower order: the mission's, or with
+        ``formation.reassign`` handed to the nearest followers when the formation starts
+        and whenever its frame has turned ``reassign_turn`` since (a reversal)."""
+        p = self.params
+        if not p.reassign:
+            return self.slots
+        course = self.law_state.course if self.law_state.started else leader.yaw
+        turned = (
+            math.inf
+            if self._assigned_course is None
+            else abs(formation.wrap(course - self._assigned_course))
+        )
+        if turned >= p.reassign_turn:
+            targets = formation.slot_positions(leader.pos, formation.rotation(course), self.slots)
+            perm = safety.assign(pos, targets)
+            moved = perm != self._slot_of
+            if moved.any():
+                log.log(
+                    logging.INFO if self._assigned_course is None else logging.WARNING,
+                    "slots handed to the nearest followers: %s",
+                    ", ".join(
+                        f"{f.name} -> slot of {self.followers[perm[i]].name}"
+                        for i, f in enumerate(self.followers)
+                        if moved[i]
+                    ),
+                )
+                self.reassignments += 1
+                if self.law_state.integral is not None:
+                    integral = self.law_state.integral.copy()
+                    integral[moved] = 0.0
+                    self.law_state = replace(self.law_state, integral=integral)
+            self._slot_of, self._assigned_course = perm, course
+        return self.slots[self._slot_of]
+
+    def _keep_apart(
+        self, cmd: formation.Command, pos: np.ndarray, vel: np.ndarray, leader: formation.Leader
+    ) -> formation.Command:
+        """The law's commands through the safety filter (gcs/safety.py): no two vehicles,
+        the leader included, closer than ``min_separation``. A changed command carries no
+        acceleration feedforward and is no faster than ``max_speed``."""
+        p = self.params
+        everyone = np.vstack([cmd.leader_pos[None, :], pos])
+        velocities = np.vstack([np.asarray(leader.vel, dtype=float)[None, :], vel])
+        way = np.hypot(*(cmd.slot_pos[:, :2] - pos[:, :2]).T)  # each stops in its slot
+        planned = np.full((len(everyone), 2), math.nan)
+        planned[0] = self._leader_cmd[:2]  # a scripted leader's velocity this cycle
+        out = safety.filter_commands(
+            everyone, velocities, np.arange(1, len(pos) + 1), cmd.vel[:, :2], cmd.valid,
+            self._limits, np.where(np.isfinite(way), way, math.inf), planned,
+        )  # fmt: skip
+        if not out.changed.any():
+            return cmd
+        self.avoiding_cycles += 1
+        self.avoided += out.changed
+        new_vel, new_acc = cmd.vel.copy(), cmd.acc.copy()
+        speed = np.hypot(out.vel[:, 0], out.vel[:, 1])
+        fast = speed > p.max_speed
+        new_vel[:, :2] = out.vel
+        new_vel[fast, :2] *= (p.max_speed / speed[fast])[:, None]
+        new_acc[out.changed] = 0.0
+        return replace(cmd, vel=new_vel, acc=new_acc, saturated=cmd.saturated | out.changed)
 
     def _drag(self, s: VehicleState) -> float:
         """The drag to feed forward to this vehicle's acceleration setpoints, 1/s."""
@@ -1006,6 +1086,17 @@ class Manager:
             "attached": sorted(self.attached),
             "rejoined": sorted(self.rejoined),
             "cycle_errors": self.cycle_errors,
+            "avoidance": {
+                "cycles": self.avoiding_cycles,
+                "commands_changed": {
+                    f.name: int(n) for f, n in zip(self.followers, self.avoided, strict=True)
+                },
+                "reassignments": self.reassignments,
+                "slots": {
+                    f.name: self.followers[k].name
+                    for f, k in zip(self.followers, self._slot_of, strict=True)
+                },
+            },
             "vehicles": {
                 s.name: {
                     "sysid": s.sysid,

@@ -22,6 +22,7 @@ vehicles:
 
 formation:
   min_spacing: 1.0
+  reassign: false  # the paper's vehicles in their Table 3 slots
 
 leader:
   mode: scripted

@@ -79,6 +79,8 @@ _FORMATION_KEYS = (
     "gains", "max_speed", "max_accel", "approach_accel", "response_time", "max_climb",
     "integrator_limit", "integrator_zone", "course", "course_rate_window", "course_tau",
     "estimate_tau", "accel_feedforward", "lead_time", "yaw", "min_spacing", "position_filter",
+    "min_separation", "separation_margin", "avoid_horizon", "avoid_range", "reassign",
+    "reassign_turn",
 )  # fmt: skip
 _GAINS_KEYS = ("forward", "lateral", "vertical")
 _PI_KEYS = ("kp", "ki")
@@ -614,6 +616,17 @@ def _formation(top: _Map) -> Formation:
                 f"({_fmt(trust)} m/s): the course is trusted above trust_speed and frozen "
                 "below freeze_speed (hysteresis)",
             )
+    min_spacing = m.read("min_spacing", _num(gt=0, unit="m"), d.min_spacing)
+    min_separation = m.read("min_separation", _num(gt=0, unit="m"), d.min_separation)
+    margin = m.read("separation_margin", _num(ge=0, unit="m"), d.separation_margin)
+    bad = ("formation.min_spacing", "formation.min_separation", "formation.separation_margin")
+    if not any(m.errs.failed(k) for k in bad) and min_separation + margin >= min_spacing:
+        m.errs.add(
+            "formation.min_separation" if m.has("min_separation") else "formation.min_spacing",
+            f"min_separation + separation_margin ({_fmt(min_separation + margin)} m) must be "
+            f"below min_spacing ({_fmt(min_spacing)} m): followers in their slots would be "
+            "pushed apart by the safety filter",
+        )
     return Formation(
         forward=forward,
         lateral=lateral,
@@ -636,8 +649,16 @@ def _formation(top: _Map) -> Formation:
             "course_rate_window", _num(ge=0, le=3, unit="s"), d.course_rate_window
         ),
         yaw=m.read("yaw", _choice(YAW_MODES), d.yaw),
-        min_spacing=m.read("min_spacing", _num(gt=0, unit="m"), d.min_spacing),
+        min_spacing=min_spacing,
         position_filter=m.read("position_filter", _num(ge=0, le=2, unit="s"), d.position_filter),
+        min_separation=min_separation,
+        separation_margin=margin,
+        avoid_horizon=m.read("avoid_horizon", _num(gt=0, le=10, unit="s"), d.avoid_horizon),
+        avoid_range=m.read("avoid_range", _num(gt=0, unit="m"), d.avoid_range),
+        reassign=m.read("reassign", _boolean, d.reassign),
+        reassign_turn=math.radians(
+            m.read("reassign_turn", _num(gt=0, le=180, unit="deg"), math.degrees(d.reassign_turn))
+        ),
     )
 
 

@@ -135,6 +135,20 @@ class Formation:
     #: time constant before the law uses it (gcs/position_filter.py), s; 0: off (a real
     #: autopilot's EKF output is smooth; for white telemetry noise).
     position_filter: float = 0.0
+    #: The safety filter (gcs/safety.py) keeps every two vehicles at least this far apart
+    #: horizontally, m, less than ``min_spacing`` (in their slots it is idle) ...
+    min_separation: float = 0.7
+    #: ... aiming this much wider for the vehicles' velocity lag, m ...
+    separation_margin: float = 0.2
+    #: ... judging each pair's way this far ahead, s ...
+    avoid_horizon: float = 1.5
+    #: ... with every vehicle nearer than this horizontally, m.
+    avoid_range: float = 4.0
+    #: Slots handed to the nearest followers (optimal assignment, gcs/safety.py): when the
+    #: formation starts, and again once its frame has turned ``reassign_turn`` rad since
+    #: the last assignment. False: each follower flies the slot the mission gives it.
+    reassign: bool = True
+    reassign_turn: float = math.radians(90.0)
 
 
 @dataclass(frozen=True)

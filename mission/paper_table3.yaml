@@ -36,6 +36,9 @@ vehicles:
 formation:
   # Gains, limits and course thresholds are model.py's defaults.
   min_spacing: 1.0
+  # Table 3 gives each follower its slot, and the paper's forming is measured with it
+  # (the nearest-follower assignment would swap follower2 and follower3).
+  reassign: false
 
 leader:
   mode: scripted

@@ -221,7 +221,8 @@ def gcs_dies(
 ) -> dict:
     """Fly ``mission`` on real ``kind`` vehicles, SIGKILL the GCS 4 s into the formation,
     then listen where it listened for ``listen`` flight seconds: every vehicle's flight
-    modes seen (custom_mode, in order) and how far it moved, m. With ``restart`` (s), a new
+    modes seen (custom_mode, in order) and how it coasted and stopped (:func:`_coasted`).
+    With ``restart`` (s), a new
     GCS is then started against the airborne fleet for a formation phase that long: its
     exit status, summary and tlog's altitudes (``restarted``). Run in a process of its
     own (it enters a private network namespace as root): ``python -c`` below."""
@@ -229,8 +230,6 @@ def gcs_dies(
     import signal
     import socket
     import time
-
-    import numpy as np
 
     from mission.connection import parse_connection
     from mission.wire import FrameDecoder
@@ -254,10 +253,17 @@ def gcs_dies(
             socks.append(s)
         decoder = FrameDecoder()
         modes: dict[int, list[int]] = {}
-        first: dict[int, np.ndarray] = {}
-        last: dict[int, np.ndarray] = {}
-        end = time.monotonic() + listen / speedup
-        while time.monotonic() < end:
+        track: dict[int, list[tuple[float, ...]]] = {}
+        # until every vehicle's own clock has run ``listen`` s (an instance may run slower
+        # than ``speedup`` on a busy machine), or four times as long in wall time
+        end = time.monotonic() + 4.0 * listen / speedup
+
+        def heard_enough() -> bool:
+            return len(track) == len(fleet.mission.vehicles) and all(
+                rows[-1][1] - rows[0][1] >= listen for rows in track.values()
+            )
+
+        while time.monotonic() < end and not heard_enough():
             for s in socks:
                 try:
                     data = s.recv(65536)
@@ -270,16 +276,13 @@ def gcs_dies(
                         if not seen or seen[-1] != msg.custom_mode:
                             seen.append(msg.custom_mode)
                     elif msg.get_type() == "LOCAL_POSITION_NED":
-                        here = np.array([msg.x, msg.y])
-                        first.setdefault(sysid, here)
-                        last[sysid] = here
+                        sample = (time.monotonic(), msg.time_boot_ms / 1000.0, msg.x, msg.y,
+                                  msg.vx, msg.vy)  # fmt: skip
+                        track.setdefault(sysid, []).append(sample)
             time.sleep(0.005)
         for s in socks:
             s.close()
-        seen = {
-            "modes": {str(k): v for k, v in modes.items()},
-            "moved": {str(k): float(np.linalg.norm(last[k] - first[k])) for k in last},
-        }
+        seen = {"modes": {str(k): v for k, v in modes.items()}, **_coasted(track, fleet.mission)}
         if restart is not None:
             seen["restarted"] = _restart_gcs(mission, links, speedup, restart, workdir)
         return seen
@@ -308,6 +311,49 @@ def _restart_gcs(mission: Path, links: list[str], speedup: float, duration: floa
         "summary": json.loads(summary.read_text()) if summary.exists() else None,
         "heights": heights,
     }
+
+
+def _coasted(track: dict[int, list[tuple[float, ...]]], mission) -> dict:
+    """What each vehicle did once nobody commanded it, from its LOCAL_POSITION_NED
+    samples (``track[sysid]``: (received, monotonic s; its time_boot, s; x, y, m; vx, vy,
+    m/s)): its speed in the first sample, m/s (``speed``), how far it moved, m
+    (``moved``), how long until it was slower than 0.2 m/s for good, s of its own time
+    (``stopped``; None: never), and the closest two came, m (``closest``: each local
+    frame placed at the vehicle's mission start, its home; samples compared as received).
+    """
+    import numpy as np
+
+    starts = {v.sysid: np.array(v.start[:2]) for v in mission.vehicles}
+    out: dict = {"speed": {}, "moved": {}, "stopped": {}}
+    placed = {}
+    for sysid, rows in track.items():
+        r = np.array(rows)
+        boot, xy, speed = r[:, 1], r[:, 2:4], np.hypot(r[:, 4], r[:, 5])
+        key = str(sysid)
+        out["speed"][key] = float(speed[0])
+        out["moved"][key] = float(np.linalg.norm(xy[-1] - xy[0]))
+        fast = np.flatnonzero(speed >= 0.2)
+        if not len(fast):
+            out["stopped"][key] = 0.0
+        elif fast[-1] == len(boot) - 1:
+            out["stopped"][key] = None
+        else:
+            out["stopped"][key] = float(boot[fast[-1] + 1] - boot[0])
+        placed[sysid] = (r[:, 0], xy + starts[sysid])
+    grid = np.arange(
+        max(t[0] for t, _ in placed.values()), min(t[-1] for t, _ in placed.values()), 0.005
+    )
+
+    def at(sysid: int) -> np.ndarray:
+        t, xy = placed[sysid]
+        return np.column_stack([np.interp(grid, t, xy[:, k]) for k in (0, 1)])
+
+    ids = sorted(placed)
+    out["closest"] = min(
+        float(np.min(np.linalg.norm(at(a) - at(b), axis=1)))
+        for i, a in enumerate(ids) for b in ids[i + 1:]
+    )  # fmt: skip
+    return out
 
 
 def run_gcs_dies(

@@ -228,6 +228,43 @@ def test_ardupilot_guid_timeout_holds_the_velocity_3_s_then_brakes_and_stays_gui
     assert abs(lpn(g)[-1].x - x) < 0.1
 
 
+def test_ardupilot_guid_timeout_of_a_position_and_velocity_target_stops_where_it_had_got():
+    """Real ArduCopter SITL (a leader when the GCS was killed, tests/test_real_stacks.py):
+    the target moves on at its velocity for GUID_TIMEOUT, then the velocity is zeroed and
+    the position target stays there: the vehicle stops at it (it overshot by 1.3 m and
+    flew back), not a braking distance beyond."""
+    g = booted("ardupilot")
+    hover(g)
+    x0, t0 = lpn(g)[-1].x, g.t
+    mask = 0b110111000000  # position and velocity, no acceleration, no yaw
+
+    def send(t: float) -> None:
+        g.send(target(mask=mask, pos=(x0 + 1.5 * (t - t0), 0.0, -5.0), vel=(1.5, 0.0, 0.0)))
+
+    g.run_while(4.0, send, 0.1)
+    send(g.t)
+    t_last, x_last = g.t, x0 + 1.5 * (g.t - t0)
+    g.run(10.0)
+    speed = [(boot_s(m) - t_last, math.hypot(m.vx, m.vy)) for m in lpn(g, t_last)]
+    assert all(abs(v - 1.5) < 0.1 for t, v in speed if 0.5 < t < 2.9), "held for GUID_TIMEOUT"
+    assert lpn(g)[-1].x == pytest.approx(x_last + 1.5 * 3.0, abs=0.3)
+    assert g.heartbeat().custom_mode == ArduCopter.GUIDED
+
+
+def test_ardupilot_with_the_yaw_ignored_faces_its_own_velocity_not_the_setpoints():
+    """ArduCopter's look-ahead yaw: a velocity step from 2 m/s north to 2 m/s south leaves
+    the nose north while the vehicle brakes, and turns it south once it flies south."""
+    g = booted("ardupilot")
+    hover(g)
+    free = VEL_ONLY | IGN_YAW | IGN_RATE
+    stream(g, target(mask=free, vel=(2.0, 0.0, 0.0)), 5.0)
+    assert last(g, "ATTITUDE").yaw == pytest.approx(0.0, abs=0.05)
+    stream(g, target(mask=free, vel=(-2.0, 0.0, 0.0)), 0.3)
+    assert lpn(g)[-1].vx > 1.0 and abs(last(g, "ATTITUDE").yaw) < 0.1  # still braking
+    stream(g, target(mask=free, vel=(-2.0, 0.0, 0.0)), 5.0)
+    assert abs(last(g, "ATTITUDE").yaw) == pytest.approx(math.pi, abs=0.05)
+
+
 def test_ardupilot_guid_timeout_is_the_parameter():
     g = booted("ardupilot")
     g.send(M.MAVLink_param_set_message(1, 1, b"GUID_TIMEOUT", 1.0, M.MAV_PARAM_TYPE_REAL32))

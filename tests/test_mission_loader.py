@@ -150,7 +150,7 @@ def test_paper_table3_is_table3() -> None:
     assert m.end_action == "hold"
     assert m.duration is None
     assert m.flight_duration == 63.5
-    assert m.formation == Formation(min_spacing=1.0)  # the defaults
+    assert m.formation == Formation(min_spacing=1.0, reassign=False)  # defaults, own slots
     assert m.gcs == Gcs()
     assert m.leader.mode == "scripted"
     assert m.leader.heading == 0.0

@@ -70,7 +70,10 @@ def assert_arducopter_figures(flight, scale: float = 1.0, straight_rms: float = 
     assert flight.worst(STRAIGHT, "rms") <= straight_rms
     assert flight.worst(("turn",), "peak") <= 0.25 * scale
     assert f["min_separation"]["distance"] >= 0.8 / scale, f["min_separation"]
-    assert f["max_sample_delay"] < 0.5  # the GCS placed its samples (it saw them this late)
+    # the GCS placed its samples at the instants they were taken (it saw them this late):
+    # at 4x on two busy cores one stall of 0.18 wall s (0.73 flight s) was seen in CI
+    assert f["p99_sample_delay"] < 0.25, f["p99_sample_delay"]
+    assert f["max_sample_delay"] < 1.5, f["max_sample_delay"]
     assert_origins_reported(flight)
 
 
@@ -163,6 +166,39 @@ def test_px4_sih_flies_the_paper_formation(tmp_path, ramp):
     assert_agrees_with_the_tlog(flight, tolerance=0.06, until=54.5, kept=False)
 
 
+@needs_arducopter
+@pytest.mark.parametrize(
+    "name",
+    [
+        "seven_vee_reversal",
+        "paper_crossing",
+        # the reversal's and the crossing's cases are the filter's; slow, to keep the
+        # default run near 10 minutes
+        pytest.param("seven_vee_figure_eight", marks=pytest.mark.slow),
+    ],
+)
+def test_arducopter_sitl_keeps_every_two_vehicles_apart(tmp_path, name):
+    """tests/test_avoidance.py's missions on real vehicles, every figure from the tlog.
+    Measured: the reversal 1.45 m apart at closest, formed again (0.02 m RMS) as the
+    leader slows; the crossing 0.80 m, formed in 9.8 s; the figure-eight 1.90 m, the
+    filter idle, 0.07-0.09 m RMS in the loops."""
+    flight = fly(tmp_path / "flight", "arducopter-sitl", ROOT / "mission" / f"{name}.yaml", 4)
+    f, avoidance = flight.figures, flight.summary["avoidance"]
+    assert flight.status == 0, flight.output
+    assert flight.summary["lost"] == []
+    assert f["min_separation"]["distance"] >= 0.7, f["min_separation"]
+    if name == "seven_vee_reversal":
+        assert avoidance["reassignments"] == 2, avoidance  # at assembly, at the reversal
+        late = [p["rms_all"] for p in f["phases"] if p["start"] >= 32.0]  # slowing, hold
+        assert late and max(late) <= 0.1, f["phases"]
+    elif name == "paper_crossing":
+        assert avoidance["cycles"] > 0, avoidance
+        assert f["time_to_form"] is not None and f["time_to_form"] <= 14.0, f
+    else:
+        assert avoidance["cycles"] <= 10, avoidance
+        assert flight.worst(("right loop", "left loop"), "rms") <= 0.15
+
+
 PAIR = ROOT / "mission" / "pair_straight.yaml"
 PX4_HOLD, PX4_RTL, GUIDED = (4 << 16) | (3 << 24), (4 << 16) | (5 << 24), 4
 
@@ -190,10 +226,25 @@ def test_arducopter_brakes_and_holds_in_guided_when_the_gcs_dies_and_a_new_gcs_a
     tmp_path,
 ):
     """GUID_TIMEOUT: the last velocity for 3 s, then a stop, still in GUIDED. A GCS started
-    then attaches to the hovering pair (no takeoff) and flies the formation."""
+    then attaches to the hovering pair (no takeoff) and flies the formation.
+
+    Not yet as the issue asks (every vehicle stopping alike): the leader, flown by position
+    + velocity, overshoots the target it had when it timed out by 1.3 m and flies back to
+    it; the follower brakes from its velocity (1.7 m from 2 m/s) and stays. It ends 0.7 m
+    ahead of the leader, 1 m to its side, though its slot is 2 m behind (measured: closest
+    1.0 m). Anchoring the followers' setpoints at their positions would stop them alike,
+    but tried on the paper flight it let the formation slip (0.29 m RMS after the turn
+    against 0.03 m)."""
     seen = run_gcs_dies("arducopter-sitl", PAIR, 4, tmp_path, restart=20.0)
     assert seen["modes"]["2"] == [GUIDED], seen
-    assert seen["moved"]["2"] < 2.0 * 3.5 + 2.0, seen  # 2 m/s for 3 s and a 1.7 m stop
+    for sysid in ("1", "2"):
+        v = seen["speed"][sysid]  # as the first GCS died: 2.0 m/s, 2.5 catching up
+        # its last velocity for (at most) GUID_TIMEOUT, then a stop of 1.7 m from 2 m/s
+        assert seen["moved"][sysid] <= 3.0 * v + 0.5 * v * v + 0.3, seen
+        # stopped for good within 3 s and a 4 s stop (measured 4.4 s follower, 6.5 leader)
+        assert seen["stopped"][sysid] is not None, seen
+        assert seen["stopped"][sysid] <= 8.0, seen
+    assert seen["closest"] >= 0.8, seen
     assert_attached(seen["restarted"])
 
 

@@ -744,8 +744,9 @@ class ArduCopter(Autopilot):
         return t - sp.t > self.params["GUID_TIMEOUT"].value
 
     def update_setpoint_watchdog(self, t: float, dt: float) -> None:
-        # GUID_TIMEOUT over a velocity or position + velocity target: brake to a hover
-        # and stay in GUIDED (the target is dropped, as ArduCopter zeroes it)
+        # GUID_TIMEOUT over a velocity target: brake to a hover and stay in GUIDED (the
+        # target is dropped, as ArduCopter zeroes it); over a position + velocity target
+        # the velocity is zeroed and the position target stays where it had moved on to
         sp = self.flight.setpoint
         if (
             sp is not None
@@ -753,7 +754,17 @@ class ArduCopter(Autopilot):
             and not self.flight.taking_off
             and self.setpoint_stale(t)
         ):
-            self.hold_here()
+            if sp.pos is not None and sp.vel is not None:
+                timeout = self.params["GUID_TIMEOUT"].value
+                self._position_target(self.moving_target(sp, sp.t + timeout), t)
+            else:
+                self.hold_here()
+
+    def _position_target(self, target: np.ndarray, t: float) -> None:
+        """A position target alone (world NED, m), as GUIDED holds one: it never times out."""
+        mask = _IGNORE_VEL | _IGNORE_ACC | _IGNORE_YAW | _IGNORE_YAW_RATE
+        local = (*(target - self.origin).tolist(), *(0.0,) * 8)
+        self.flight.setpoint = Setpoint(t, target, None, None, None, None, mask, local)
 
     def moving_target(self, sp: Setpoint, t: float) -> np.ndarray | None:
         # ArduCopter moves a position + velocity target on at its velocity
@@ -771,12 +782,9 @@ class ArduCopter(Autopilot):
         if self.mode == self.GUIDED:
             # GUIDED goes on holding the takeoff target as a position target (it
             # does not time out), so the vehicle settles at the altitude asked for
-            f = self.flight
-            target = f.hold_pos.copy()
-            target[2] = f.takeoff_z
-            mask = _IGNORE_VEL | _IGNORE_ACC | _IGNORE_YAW | _IGNORE_YAW_RATE
-            local = (*(target - self.origin).tolist(), *(0.0,) * 8)
-            f.setpoint = Setpoint(t, target, None, None, None, None, mask, local)
+            target = self.flight.hold_pos.copy()
+            target[2] = self.flight.takeoff_z
+            self._position_target(target, t)
 
     def heartbeat_base_mode(self) -> int:
         base = (
@@ -797,10 +805,12 @@ class ArduCopter(Autopilot):
         return self.params["LAND_SPEED"].value / 100.0
 
     def yaw_free(self, sp: Setpoint) -> tuple[float | None, float | None]:
-        # ArduCopter with the yaw bits ignored turns the nose to the direction of travel
-        v = sp.vel
-        if v is not None and math.hypot(v[0], v[1]) > 0.5:
-            return math.atan2(v[1], v[0]), None
+        # ArduCopter with the yaw bits ignored turns the nose to its direction of travel:
+        # its own velocity above 1 m/s, not the setpoint's (look-ahead yaw), so a reversal
+        # does not spin it round before it has slowed
+        v = self.v.vel[self.i]
+        if math.hypot(v[0], v[1]) > 1.0:
+            self.flight.hold_yaw = math.atan2(v[1], v[0])
         return self.flight.hold_yaw, None
 
 

@@ -1,0 +1,239 @@
+"""Keeping vehicles apart: a safety filter on the followers' commands, and slot assignment.
+
+Pure, like the law: numpy in, numpy out, no I/O, no clock. Horizontal only (NED north,
+east; m, m/s): vehicles nearer than the separation vertically count as level.
+
+**The filter** is a control barrier function on each pair's distance d, acting only on
+pairs on a collision course. Follower i's command v_i is changed as little as possible
+(least squares) so that, with n the unit vector from vehicle j to i and g = d − d_s,
+
+    n · v_i ≥ n · v_j − w · v_stop(g)
+
+with v_j as reported: i closes on j, as j flies now, no faster than w · v_stop(g).
+v_stop(g) is the speed a vehicle can close a gap g at and still stop within it,
+reacting after ``reaction`` s and braking at ``brake`` m/s² (v τ + v²/2a = g; for a
+pair already inside d_s, g/τ < 0: it must open). w is ½ against another follower this
+filter steers and 1 against the leader or a vehicle it does not command. Each of a
+pair acts as if the other kept its velocity, since vehicles answer their commands a
+response time late: both give way, and the pair never closes faster than v_stop(g)
+(measured: sharing the change instead, as ORCA does, let two followers meeting head on
+come within 0.30 m on the simulator).
+
+A pair counts when it is inside d_s, or would be within ``horizon`` s flying on as it
+flies now, or as it is about to (a follower its command, a scripted leader its plan,
+anyone else as reported); a follower flies on only as far as its slot, where it will
+stop. A formation in its slots, turning as one or not, has no such pair and flies
+untouched, and so do the paper's followers as they form (they pass 1 m apart).
+
+A filtered command that lost more than half its speed along the way asked for is
+offered half the loss again to its right (and filtered once more): two followers
+meeting head on both sidestep to their right and pass, and one blocked by a vehicle
+hovering in its way goes round it, instead of waiting nose to nose.
+
+**Assignment**: which follower flies which slot, chosen to minimise the sum of
+horizontal distances (``scipy.optimize.linear_sum_assignment``): at assembly, and
+when the formation's frame has turned far (a course reversal turns every slot round
+the leader; handing the left slots to the followers now on the left keeps them from
+sweeping through each other). With the sum of distances (not of their squares) no
+two followers' straight ways to their slots cross: two that crossed could swap slots
+and both go shorter (the triangle inequality). After a reversal each follower then
+passes the leader on its own side, at its own lateral offset.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment, linprog
+
+#: A command that lost more than this fraction of its speed is blocked ...
+BLOCKED = 0.5
+#: ... and is offered this fraction of the loss again, to its right.
+GIVE_BACK = 0.5
+
+
+@dataclass(frozen=True)
+class Filtered:
+    """The safe commands (M, 2) m/s, which followers' commands were changed (M,), and
+    the smallest horizontal distance to another vehicle each follower has now (M,), m."""
+
+    vel: np.ndarray
+    changed: np.ndarray
+    nearest: np.ndarray
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What the filter keeps: ``separation`` d_s, m; ``horizon`` how far ahead a pair's
+    course is judged, s; ``reach`` the horizontal range others count from, m;
+    ``reaction`` and ``brake`` the vehicles' response time, s, and braking, m/s²."""
+
+    separation: float
+    horizon: float
+    reach: float
+    reaction: float
+    brake: float
+
+
+def filter_commands(
+    pos: np.ndarray,
+    vel: np.ndarray,
+    rows: np.ndarray,
+    cmd: np.ndarray,
+    active: np.ndarray,
+    limits: Limits,
+    way: np.ndarray | None = None,
+    planned: np.ndarray | None = None,
+) -> Filtered:
+    """Filter the commands ``cmd`` (M, 2) of the followers at ``rows`` (M,) of ``pos`` and
+    ``vel`` (N, 3) (every vehicle, common frame NED; NaN rows are unknown). Only
+    ``active`` (M,) followers are filtered (and count as commanded); the others keep
+    their command. ``way`` (M,): how far each follower is from its slot, where it will
+    stop, m (default: it flies on). ``planned`` (N, 2): what the others not filtered
+    here are about to fly, where known (a scripted leader's plan; NaN: as reported)."""
+    cmd = np.asarray(cmd, dtype=float)
+    out = cmd.copy()
+    m = len(rows)
+    changed = np.zeros(m, dtype=bool)
+    nearest = np.full(m, math.inf)
+    known = np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1)
+    commanded = np.zeros(len(pos), dtype=bool)
+    commanded[rows[active]] = True
+    intent = vel[:, :2].copy()  # what each is about to fly
+    if planned is not None:
+        known_plan = np.all(np.isfinite(planned), axis=1)
+        intent[known_plan] = planned[known_plan]
+    intent[rows[active]] = cmd[active]
+    ahead = np.full(len(pos), math.inf)  # how far each flies on before it stops
+    if way is not None:
+        ahead[rows[active]] = np.asarray(way, dtype=float)[active]
+    now_for = _time_to_go(ahead, vel[:, :2])
+    then_for = _time_to_go(ahead, intent)
+    d_s = limits.separation
+    for k in range(m):
+        i = rows[k]
+        if not (active[k] and known[i]):
+            continue
+        rel_pos = pos[:, :2] - pos[i, :2]  # from i to each other
+        dist = np.hypot(rel_pos[:, 0], rel_pos[:, 1])
+        near = known & (dist < limits.reach) & (np.abs(pos[:, 2] - pos[i, 2]) < d_s)
+        near[i] = False
+        if not near.any():
+            continue
+        nearest[k] = float(dist[near].min())
+        near &= dist > 1e-6  # a vehicle at the very same point gives no direction
+        j = np.flatnonzero(near)
+        h = limits.horizon
+        course = (
+            (dist[j] <= d_s)
+            | (_closest(rel_pos[j], vel[i, :2], now_for[i], vel[j, :2], now_for[j], h) < d_s)
+            | (_closest(rel_pos[j], intent[i], then_for[i], intent[j], then_for[j], h) < d_s)
+        )
+        j = j[course]
+        if not len(j):
+            continue
+        normals = -rel_pos[j] / dist[j, None]  # from each other to i
+        allowed = np.array([_stop_speed(g, limits.reaction, limits.brake) for g in dist[j] - d_s])
+        share = np.where(commanded[j], 0.5, 1.0)
+        bounds = np.einsum("ij,ij->i", normals, vel[j, :2]) - share * allowed
+        safe = _closest_feasible(cmd[k], normals, bounds)
+        speed = math.hypot(cmd[k, 0], cmd[k, 1])
+        if speed > 1e-9:
+            way = cmd[k] / speed
+            lost = speed - float(safe @ way)
+            if lost > BLOCKED * speed:
+                right = np.array([-way[1], way[0]])  # north, east: right of the way
+                aside = _closest_feasible(cmd[k] + GIVE_BACK * lost * right, normals, bounds)
+                # boxed in, the sidestep must not break the limits worse
+                worst = min(float(np.min(normals @ safe - bounds)), 0.0)
+                if float(np.min(normals @ aside - bounds)) >= worst - 1e-12:
+                    safe = aside
+        if not np.allclose(safe, cmd[k], atol=1e-9):
+            out[k] = safe
+            changed[k] = True
+    return Filtered(out, changed, nearest)
+
+
+def _time_to_go(ahead: np.ndarray, vel: np.ndarray) -> np.ndarray:
+    """How long each vehicle flies ``ahead`` m at its velocity (N, 2), s (inf: on and on)."""
+    speed = np.hypot(vel[:, 0], vel[:, 1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = ahead / speed
+    return np.where(np.isnan(t), math.inf, t)
+
+
+#: Instants the way a pair is about to fly is judged at, as fractions of the horizon.
+_SAMPLES = np.linspace(0.0, 1.0, 31)
+
+
+def _closest(
+    rel_pos: np.ndarray,
+    mine: np.ndarray,
+    my_time: float,
+    theirs: np.ndarray,
+    their_times: np.ndarray,
+    horizon: float,
+) -> np.ndarray:
+    """How near i comes to each other within ``horizon`` s if each flies its velocity
+    (``mine`` (2,), ``theirs`` (K, 2)) for its time (then stops where it is), m;
+    ``rel_pos`` (K, 2) from i to each other."""
+    t = _SAMPLES * horizon  # (S,)
+    me = np.minimum(t, my_time)[:, None] * mine  # (S, 2)
+    them = np.minimum(t[None, :], their_times[:, None])[:, :, None] * theirs[:, None, :]
+    gap = rel_pos[:, None, :] + them - me[None, :, :]  # (K, S, 2)
+    return np.min(np.hypot(gap[..., 0], gap[..., 1]), axis=1)
+
+
+def _stop_speed(gap: float, reaction: float, brake: float) -> float:
+    """The speed a vehicle can close a ``gap`` (m) at and still stop within it, reacting
+    after ``reaction`` s and braking at ``brake`` m/s²; a negative gap (too close
+    already) gives a negative one, gap / reaction: the speed to open at."""
+    if gap <= 0.0:
+        return gap / reaction
+    return brake * (math.sqrt(reaction * reaction + 2.0 * gap / brake) - reaction)
+
+
+def _closest_feasible(v: np.ndarray, normals: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """The 2-vector closest to ``v`` with normals @ x ≥ bounds (rows); where no vector
+    meets them all (a vehicle boxed in), the one that breaks the worst of them least."""
+    if np.all(normals @ v >= bounds - 1e-12):
+        return v
+    candidates = [v + max(b - nrm @ v, 0.0) * nrm for nrm, b in zip(normals, bounds, strict=True)]
+    k = len(bounds)
+    for a in range(k):
+        for b in range(a + 1, k):
+            basis = np.array([normals[a], normals[b]])
+            if abs(np.linalg.det(basis)) > 1e-9:
+                candidates.append(np.linalg.solve(basis, np.array([bounds[a], bounds[b]])))
+    cands = np.array(candidates)
+    ok = np.min(cands @ normals.T - bounds, axis=1) >= -1e-9
+    if ok.any():
+        return cands[np.flatnonzero(ok)[np.argmin(np.linalg.norm(cands[ok] - v, axis=1))]]
+    # boxed in: maximise the smallest slack t (normals @ x − t ≥ bounds), a small LP
+    lp = linprog(
+        c=[0.0, 0.0, -1.0],
+        A_ub=np.column_stack([-normals, np.ones(k)]),
+        b_ub=-bounds,
+        bounds=[(None, None)] * 3,
+        method="highs",
+    )
+    return lp.x[:2] if lp.status == 0 else v
+
+
+def assign(pos: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """The slot each follower should fly: ``perm[i]`` is the row of ``targets`` (M, 2+)
+    for follower ``pos[i]`` (M, 2+), minimising the sum of horizontal distances.
+    Followers with unknown (NaN) positions keep their own slot where it is free."""
+    p = np.asarray(pos, dtype=float)[:, :2]
+    t = np.asarray(targets, dtype=float)[:, :2]
+    cost = np.linalg.norm(p[:, None, :] - t[None, :, :], axis=2)
+    unknown = ~np.all(np.isfinite(p), axis=1)
+    # an unknown follower costs the same anywhere but a little less at its own slot
+    cost[unknown] = 1e6
+    cost[unknown, np.flatnonzero(unknown)] = 0.0
+    rows, cols = linear_sum_assignment(cost)
+    perm = np.empty(len(p), dtype=int)
+    perm[rows] = cols
+    return perm

@@ -1,0 +1,90 @@
+"""Collision avoidance flown on the simulator in process (flights.run.fly_offline): the
+safety filter (gcs/safety.py) and slot reassignment keep every two vehicles, the leader
+included, at least formation.min_separation (0.7 m) apart through course reversals,
+figure-eights and followers that must cross each other to reach their slots. The same
+missions fly on real ArduCopter SITL in tests/test_real_stacks.py."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from flights.run import fly_offline
+from mission.loader import load_mission
+from mission.model import Segment
+
+ROOT = Path(__file__).resolve().parent.parent
+REVERSAL = load_mission(ROOT / "mission" / "seven_vee_reversal.yaml")
+FIGURE_EIGHT = load_mission(ROOT / "mission" / "seven_vee_figure_eight.yaml")
+CROSSING = load_mission(ROOT / "mission" / "paper_crossing.yaml")
+PAPER = load_mission(ROOT / "mission" / "paper_table3.yaml")
+#: The reversal scripted at once: the leader's velocity steps from 3 m/s north to 3 m/s
+#: south, so it brakes as hard as it can, then runs after its position target (real
+#: ArduCopter SITL at up to 6.5 m/s, straight back along its track).
+AT_ONCE = replace(
+    REVERSAL,
+    leader=replace(
+        REVERSAL.leader,
+        segments=(
+            *REVERSAL.leader.segments[:3],
+            Segment("constant", 14.0, velocity=(-3.0, 0.0), label="reversed"),
+            *REVERSAL.leader.segments[5:],
+        ),
+    ),
+)
+
+
+def separation(summary) -> float:
+    return summary["formation"]["min_separation"]["distance"]
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+@pytest.mark.parametrize(
+    ("mission", "formed"), [(REVERSAL, 0.1), (AT_ONCE, 0.4)], ids=["braking", "at_once"]
+)
+def test_a_v_whose_leader_reverses_at_3_m_s_keeps_apart_and_forms_again(flavour, mission, formed):
+    """The issue's case (it measured 0.42 m with the frame swept round at 45 deg/s): the
+    frame flips when the leader is seen going back, the slots go to the nearest
+    followers, and each passes the leader on its own side. Measured: separation
+    1.47-1.48 m braking, 0.89-0.98 m at once (the leader coming back at 5 m/s); the
+    last hold's peak error 0.02-0.07 m braking, 0.10-0.35 m at once."""
+    result = fly_offline(mission, flavour=flavour)
+    s = result.summary
+    assert s["phase"] == "done" and s["lost"] == []
+    assert separation(s) >= 0.7, s["formation"]["min_separation"]
+    assert s["avoidance"]["reassignments"] == 2  # at assembly, and at the reversal
+    (hold,) = [p for p in s["formation"]["phases"] if p["label"] == "hold" and p["start"] > 30]
+    assert hold["peak_all"] < formed  # formed again by the end
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_a_v_flying_a_figure_eight_keeps_apart_and_the_filter_stands_by(flavour):
+    """Where the loops meet every slot's velocity swings across at once; no pair is on a
+    collision course, so no command is changed (measured: separation 1.79-1.80 m)."""
+    s = fly_offline(FIGURE_EIGHT, flavour=flavour).summary
+    assert s["phase"] == "done"
+    assert separation(s) >= 1.5
+    assert s["avoidance"]["cycles"] == 0
+    loops = [p for p in s["formation"]["phases"] if "loop" in p["label"]]
+    assert max(p["rms"] for p in loops) < 0.2  # measured 0.07 ardupilot, 0.14 px4
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_followers_that_must_cross_each_other_to_reach_their_slots_keep_apart(flavour):
+    """mission/paper_crossing.yaml: each follower starts on the far side of the leader
+    from its slot, head on with another (measured: 0.82-0.87 m, formed in 7-9 s)."""
+    s = fly_offline(CROSSING, flavour=flavour).summary
+    assert separation(s) >= 0.7, s["formation"]["min_separation"]
+    assert s["avoidance"]["cycles"] > 0
+    assert s["formation"]["time_to_form"] is not None
+    assert s["formation"]["time_to_form"] < 12.0
+
+
+def test_the_paper_formation_forms_as_fast_with_the_filter_standing_by():
+    """The paper's followers pass within 0.9-1.0 m of each other as they form: the filter
+    barely acts, and the formation forms as fast as without it."""
+    on = fly_offline(PAPER).summary
+    off = fly_offline(replace(PAPER, formation=replace(PAPER.formation, avoid_range=0.01)))
+    assert off.summary["avoidance"]["cycles"] == 0
+    assert on["formation"]["time_to_form"] <= off.summary["formation"]["time_to_form"] + 0.3
+    assert separation(on) >= 0.8
