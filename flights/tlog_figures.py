@@ -372,14 +372,17 @@ def _assigned(where: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """``targets`` (T, M, 3) reordered at each instant so that follower i's is the slot
     the optimal assignment (least sum of horizontal distances) gives it then: with
     ``formation.reassign`` the slots are anyone's, and a formation is formed when every
-    slot has a follower in it. (The GCS hands them out at assembly and after a
-    reversal, gcs/safety.py; once formed the two agree.)"""
-    out = targets.copy()
+    slot has a follower in it (the followers not heard then get none). The GCS hands
+    them out at assembly and after a reversal (gcs/safety.py); once formed the two
+    agree."""
+    out = np.full_like(targets, math.nan)
     for k in range(len(where)):
-        if np.all(np.isfinite(where[k])) and np.all(np.isfinite(targets[k])):
-            cost = np.linalg.norm(where[k, :, None, :2] - targets[k, None, :, :2], axis=2)
-            rows, cols = linear_sum_assignment(cost)
-            out[k, rows] = targets[k, cols]
+        known = np.flatnonzero(np.all(np.isfinite(where[k]), axis=1))  # heard then
+        if not len(known) or not np.all(np.isfinite(targets[k])):
+            continue
+        cost = np.linalg.norm(where[k, known, None, :2] - targets[k, None, :, :2], axis=2)
+        rows, cols = linear_sum_assignment(cost)
+        out[k, known[rows]] = targets[k, cols]
     return out
 
 

@@ -21,6 +21,6 @@ formation:
 
 leader:
   heading: 0     # deg, north
-  segments:      # 22 s
-    - {type: hold,     duration: 12}                       # the followers cross and form
+  segments:      # 26 s
+    - {type: hold,     duration: 16}                       # the followers cross and form
     - {type: constant, duration: 10, velocity: [1.5, 0]}

@@ -7,9 +7,11 @@ missions fly on real ArduCopter SITL in tests/test_real_stacks.py."""
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from flights.run import fly_offline
+from flights.tlog_figures import _assigned, figures
 from mission.loader import load_mission
 from mission.model import Segment
 
@@ -88,3 +90,24 @@ def test_the_paper_formation_forms_as_fast_with_the_filter_standing_by():
     assert off.summary["avoidance"]["cycles"] == 0
     assert on["formation"]["time_to_form"] <= off.summary["formation"]["time_to_form"] + 0.3
     assert separation(on) >= 0.8
+
+
+def test_the_tlogs_figures_match_followers_to_slots_and_agree_once_formed(tmp_path):
+    """With slots reassigned the tlog's figures (flights/tlog_figures.py) match followers
+    to slots at each instant, on their own: after the reversal they agree with the GCS's.
+    A follower not heard at an instant (its track ended first) gets no slot then, and the
+    others keep theirs (it had matched every follower to the mission's own slots, and read
+    a 9 m peak in a formed hold on ArduCopter SITL)."""
+    tlog = tmp_path / "gcs.tlog"
+    gcs = {p["segment"]: p for p in fly_offline(REVERSAL, tlog=tlog).summary["formation"]["phases"]}
+    own = [p for p in figures(tlog, REVERSAL)["phases"] if p["start"] >= 32.0]
+    assert [p["label"] for p in own] == ["decelerate", "hold"]  # slowing, formed again
+    for theirs in own:
+        mine = gcs[theirs["segment"]]
+        assert abs(mine["rms_all"] - theirs["rms_all"]) < 0.02, (mine, theirs)
+    where = np.array([[[0.0, 1.0, -3.0], [np.nan] * 3, [0.0, -1.0, -3.0]]])
+    slots = np.array([[[0.0, -1.0, -3.0], [5.0, 5.0, -3.0], [0.0, 1.1, -3.0]]])
+    matched = _assigned(where, slots)
+    np.testing.assert_array_equal(matched[0, 0], slots[0, 2])
+    np.testing.assert_array_equal(matched[0, 2], slots[0, 0])
+    assert np.isnan(matched[0, 1]).all()

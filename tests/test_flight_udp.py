@@ -69,7 +69,11 @@ def test_paper_formation_over_udp(tmp_path, flavour):
     assert sep == pytest.approx(offline["min_separation"]["distance"], abs=0.1)
 
 
-@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+@pytest.mark.parametrize(
+    "flavour",
+    # the PX4 flavour's twin is slow, to keep the default run near 10 minutes
+    ["ardupilot", pytest.param("px4", marks=pytest.mark.slow)],
+)
 def test_a_cpu_hog_beside_the_flight_changes_neither_the_flight_nor_its_figures(tmp_path, flavour):
     """Two busy processes (one per core) beside vehicles and GCS: datagrams arrive late and
     in bunches, the simulator catches up in bursts. The GCS places every sample at the

@@ -99,6 +99,7 @@ def test_demo_on_arducopter_sitl_flies_the_paper_formation_and_reports_it(tmp_pa
 
 
 @needs_arducopter
+@pytest.mark.slow  # its ramped twin is the demo's flight, above
 def test_arducopter_sitl_flies_the_paper_formation_entering_the_turn_at_once(tmp_path):
     flight = fly(tmp_path / "flight", "arducopter-sitl", paper(tmp_path, "ramp0"), 4)
     assert_arducopter_figures(flight)
@@ -171,17 +172,17 @@ def test_px4_sih_flies_the_paper_formation(tmp_path, ramp):
     "name",
     [
         "seven_vee_reversal",
-        "paper_crossing",
-        # the reversal's and the crossing's cases are the filter's; slow, to keep the
-        # default run near 10 minutes
+        # slow, to keep the default run near 10 minutes (tests/test_avoidance.py flies
+        # both on the simulator by default)
+        pytest.param("paper_crossing", marks=pytest.mark.slow),
         pytest.param("seven_vee_figure_eight", marks=pytest.mark.slow),
     ],
 )
 def test_arducopter_sitl_keeps_every_two_vehicles_apart(tmp_path, name):
     """tests/test_avoidance.py's missions on real vehicles, every figure from the tlog.
-    Measured: the reversal 1.45 m apart at closest, formed again (0.02 m RMS) as the
-    leader slows; the crossing 0.80 m, formed in 9.8 s; the figure-eight 1.90 m, the
-    filter idle, 0.07-0.09 m RMS in the loops."""
+    Measured: the reversal 1.44-1.45 m apart at closest, formed again (0.02 m RMS) as
+    the leader slows; the crossing 0.80-0.83 m, formed in 9.8-11.0 s; the figure-eight
+    1.90 m, the filter idle, 0.07-0.09 m RMS in the loops."""
     flight = fly(tmp_path / "flight", "arducopter-sitl", ROOT / "mission" / f"{name}.yaml", 4)
     f, avoidance = flight.figures, flight.summary["avoidance"]
     assert flight.status == 0, flight.output
