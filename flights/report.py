@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +34,8 @@ import numpy as np
 
 from mission.model import Mission
 from mission.profile import LeaderProfile
+
+log = logging.getLogger(__name__)
 
 PLOTS = (
     "trajectories.png",
@@ -151,9 +154,28 @@ def write_report(
         single_tracks = read_tracks(single[0] / "telemetry.csv")
         metrics["single_vehicle"] = single_vehicle_figures(single_tracks, single[1])
     (run / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    _plots(run, tracks, metrics, single_tracks, single[1] if single else None)
-    (run / "report.md").write_text(_markdown(metrics, mission))
+    plotted = _have_matplotlib()
+    if plotted:
+        _plots(run, tracks, metrics, single_tracks, single[1] if single else None)
+    else:
+        log.warning("%s: no plots: %s", run, NO_MATPLOTLIB)
+    (run / "report.md").write_text(_markdown(metrics, mission, plotted))
     return metrics
+
+
+#: What the report says when matplotlib is missing (the flight's files are all written).
+NO_MATPLOTLIB = (
+    "matplotlib is not installed; install the report extra (pip install "
+    "'formation-gcs[report]', or scripts/demo's .venv) for the plots"
+)
+
+
+def _have_matplotlib() -> bool:
+    try:
+        import matplotlib  # noqa: F401
+    except ModuleNotFoundError:
+        return False
+    return True
 
 
 # ---- plots --------------------------------------------------------------------------
@@ -313,7 +335,7 @@ def paper_table(metrics: dict) -> list[tuple[str, str, str]]:
     return rows
 
 
-def _markdown(metrics: dict, mission: Mission) -> str:
+def _markdown(metrics: dict, mission: Mission, plotted: bool = True) -> str:
     lines = [f"# Formation flight: {mission.name}", ""]
     if mission.description:
         lines += [mission.description, ""]
@@ -346,7 +368,9 @@ def _markdown(metrics: dict, mission: Mission) -> str:
         "slot_error.png": "Slot error per follower, time to form marked",
         "tracking_3d.png": "Single-vehicle 3-D trajectory tracking (paper Fig. 7)",
     }
-    for name in PLOTS:
+    if not plotted:
+        lines += [f"None: {NO_MATPLOTLIB}.", ""]
+    for name in PLOTS if plotted else ():
         lines += [f"### {captions[name]}", "", f"![{captions[name]}]({name})", ""]
     lines += ["## Links", ""]
     for name, c in metrics.get("links", {}).items():

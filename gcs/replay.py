@@ -161,7 +161,10 @@ def replay_offline(
 ) -> tuple[dict, TlogReport]:
     """Feed a tlog's vehicle-side frames through the GCS core; write what it sends to ``out``.
 
-    The GCS clock is the log's: seconds since its first record. The GCS's
+    The GCS clock is the log's: seconds since its first record from a mission vehicle
+    (a vehicle may first appear minutes into a log; what comes before, other systems'
+    frames, is read at that instant, and the GCS waits `gcs.connect_timeout` from
+    there, as a live GCS started with its vehicles would). The GCS's
     supervisor ticks once per distinct record time: where the recording GCS
     (the mission's GCS sysid) sent something, at that frame, so the replay
     speaks at the moments the original did and the recorded ACKs follow its
@@ -174,12 +177,22 @@ def replay_offline(
     """
     report = TlogReport(str(tlog))
     records = read_tlog(tlog, report)
-    first = next(records, None)
     station = GroundStation(mission, record_received=False)
     decoder = FrameDecoder()
     skipped_own = 0
+    ours = {v.sysid for v in mission.vehicles}
+    first = None
+    for rec in records:
+        if _source_sysid(rec.frame) in ours:
+            first = rec
+            break
+        for msg, frame in decoder.feed(rec.frame):  # before any mission vehicle: at 0
+            if msg.get_srcSystem() == mission.gcs.sysid:
+                skipped_own += 1
+            else:
+                station.receive(msg, frame, 0.0)
     if first is None:
-        return _replay_summary(station, decoder, report, 0), report
+        return _replay_summary(station, decoder, report, skipped_own), report
     epoch = first.usec / 1e6
     recorder = Recorder(out, epoch) if out is not None else None
     station.recorder = recorder

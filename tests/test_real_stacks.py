@@ -205,6 +205,7 @@ PX4_HOLD, PX4_RTL, GUIDED = (4 << 16) | (3 << 24), (4 << 16) | (5 << 24), 4
 
 
 @needs_px4
+@pytest.mark.slow  # its ArduCopter twin runs by default; both flavours in process too
 def test_px4_holds_when_the_gcs_dies_and_a_new_gcs_attaches(tmp_path):
     """With COM_OBL_RC_ACT set to Hold at bring-up, PX4 keeps its last setpoint for
     COM_OF_LOSS_T after the GCS is killed, then holds: never Return, which would fly

@@ -343,3 +343,27 @@ def test_public_logs_replayed_over_udp_to_a_live_gcs_are_counted(log):
         assert "follower1 (sysid 2)" in summary["end_reason"]
     else:
         assert (summary["phase"], summary["end_reason"]) == ("done", "shutdown")
+
+
+def test_a_vehicle_first_heard_minutes_into_a_log_is_replayed_from_there(tmp_path):
+    """Issue 11: a log whose vehicles first appear 200 s in (another system's heartbeats
+    before them) failed offline replay with "never heard from leader ... within 120 s".
+    The GCS's clock now starts at the first frame from a mission vehicle: the flight
+    replays as it does without the lead-in."""
+    mission = load_mission(SHORT_YAML)
+    late = tmp_path / "late.tlog"
+    enc = FrameEncoder(77, 1)  # a stranger, not in the mission
+    hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, 3, 0, 0, 4, 3)
+    epoch = next(read_tlog(SHORT)).usec / 1e6 - 200.0
+    rec = Recorder(late, epoch)
+    for k in range(200):
+        rec.write(enc.encode(hb), float(k))
+    for r in read_tlog(SHORT):
+        rec.write(r.frame, r.usec / 1e6 - epoch)
+    rec.close()
+    plain, _ = replay_offline(SHORT, mission)
+    delayed, _ = replay_offline(late, mission)
+    assert delayed["never_heard"] == [] and delayed["phase"] == plain["phase"]
+    assert delayed["formation"]["time_to_form"] == pytest.approx(
+        plain["formation"]["time_to_form"], abs=0.05
+    )

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import os
 import re
 import subprocess
 import sys
@@ -194,3 +195,27 @@ def test_readme_commands_are_the_ones_ci_runs():
 
 def test_default_reference_is_where_sitl_puts_its_vehicles():
     assert DEFAULT_REFERENCE.lat == pytest.approx(-35.3632, abs=1e-3)
+
+
+def test_without_matplotlib_the_run_folder_is_written_and_says_why_there_are_no_plots(tmp_path):
+    """Issue 11: it used to end in a bare ModuleNotFoundError traceback. A matplotlib that
+    cannot be imported is put first on the path (as if it were not installed)."""
+    fake = tmp_path / "no_matplotlib" / "matplotlib"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text(
+        "raise ModuleNotFoundError(\"No module named 'matplotlib'\")\n"
+    )
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "flights.run", str(SHORT), "--offline", "--out", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=180,
+        env={**os.environ, "PYTHONPATH": str(fake.parent)},
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
+    assert "no plots: matplotlib is not installed" in proc.stderr
+    for name in ("gcs.tlog", "telemetry.csv", "metrics.json", "report.md"):
+        assert (out / name).stat().st_size > 0, name
+    assert not any((out / name).exists() for name in PLOTS)
+    report = (out / "report.md").read_text()
+    assert "formation-gcs[report]" in report and "![" not in report
