@@ -141,10 +141,10 @@ def filter_commands(
         safe = _closest_feasible(cmd[k], normals, bounds)
         speed = math.hypot(cmd[k, 0], cmd[k, 1])
         if speed > 1e-9:
-            way = cmd[k] / speed
-            lost = speed - float(safe @ way)
+            heading = cmd[k] / speed
+            lost = speed - float(safe @ heading)
             if lost > BLOCKED * speed:
-                right = np.array([-way[1], way[0]])  # north, east: right of the way
+                right = np.array([-heading[1], heading[0]])  # north, east: to its right
                 aside = _closest_feasible(cmd[k] + GIVE_BACK * lost * right, normals, bounds)
                 # boxed in, the sidestep must not break the limits worse
                 worst = min(float(np.min(normals @ safe - bounds)), 0.0)
