@@ -101,11 +101,11 @@ def check_agreement(folder: Path) -> None:
     #    Between slow leader samples the GCS re-sends the last setpoint unchanged (its
     #    keep-alive, gcs/manager.py), which writes no row: repeats are one setpoint
     for f in mission.followers:
-        cmds = _distinct([
+        cmds = [
             np.array([float(r["cmd_north"]), float(r["cmd_east"]), float(r["cmd_down"])])
             for r in followers
             if int(r["sysid"]) == f.sysid
-        ])  # fmt: skip
+        ]
         seq = _distinct(sent[f.sysid])
         start = next(k for k, v in enumerate(seq) if np.allclose(v, cmds[0], atol=1e-4))
         got = np.array(seq[start : start + len(cmds)])
@@ -145,10 +145,12 @@ def check_agreement(folder: Path) -> None:
 
 
 def _distinct(vectors: list[np.ndarray]) -> list[np.ndarray]:
-    """``vectors`` with each run of repeats (to 1e-4, the CSV's decimals) kept once."""
+    """``vectors`` with each run of exact repeats (a keep-alive re-sends the very same
+    message) kept once. Not to the CSV's 4 decimals: two cycles' commands 1e-4 apart
+    would collapse in one count and not in the other (a clean-clone failure)."""
     out: list[np.ndarray] = []
     for v in vectors:
-        if not out or not np.allclose(v, out[-1], atol=1e-4):
+        if not out or not np.array_equal(v, out[-1]):
             out.append(v)
     return out
 
