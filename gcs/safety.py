@@ -135,7 +135,7 @@ def filter_commands(
         if not len(j):
             continue
         normals = -rel_pos[j] / dist[j, None]  # from each other to i
-        allowed = np.array([_stop_speed(g, limits.reaction, limits.brake) for g in dist[j] - d_s])
+        allowed = _stop_speed(dist[j] - d_s, limits.reaction, limits.brake)
         share = np.where(commanded[j], 0.5, 1.0)
         bounds = np.einsum("ij,ij->i", normals, vel[j, :2]) - share * allowed
         safe = _closest_feasible(cmd[k], normals, bounds)
@@ -186,13 +186,12 @@ def _closest(
     return np.min(np.hypot(gap[..., 0], gap[..., 1]), axis=1)
 
 
-def _stop_speed(gap: float, reaction: float, brake: float) -> float:
-    """The speed a vehicle can close a ``gap`` (m) at and still stop within it, reacting
+def _stop_speed(gap: np.ndarray, reaction: float, brake: float) -> np.ndarray:
+    """The speed a vehicle can close each ``gap`` (m) at and still stop within it, reacting
     after ``reaction`` s and braking at ``brake`` m/s²; a negative gap (too close
     already) gives a negative one, gap / reaction: the speed to open at."""
-    if gap <= 0.0:
-        return gap / reaction
-    return brake * (math.sqrt(reaction * reaction + 2.0 * gap / brake) - reaction)
+    closing = brake * (np.sqrt(reaction * reaction + 2.0 * np.maximum(gap, 0.0) / brake) - reaction)
+    return np.where(gap <= 0.0, gap / reaction, closing)
 
 
 def _closest_feasible(v: np.ndarray, normals: np.ndarray, bounds: np.ndarray) -> np.ndarray:
