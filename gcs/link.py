@@ -31,7 +31,7 @@ import logging
 import os
 import socket
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from mission.connection import Connection, parse_connection
 from mission.wire import Counters, FrameDecoder, Message, Signing
@@ -165,6 +165,8 @@ class UdpInLink(_DatagramLink):
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
         await loop.create_datagram_endpoint(lambda: self, local_addr=self.connection.address)
+        if self.connection.port == 0:  # any free port: the name says which one it got
+            self.connection = replace(self.connection, port=self.local_address[1])
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         addr = addr[:2]

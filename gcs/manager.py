@@ -325,6 +325,9 @@ class Manager:
         self.cycles = 0
         #: Formation cycles that raised (each one held the followers).
         self.cycle_errors = 0
+        #: Supervision ticks that raised; the first ends the flight in a hold, as ``failed``.
+        self.tick_errors = 0
+        self.failed = False
         self._sysids = tuple(v.sysid for v in mission.vehicles)  # record rows, mission order
         self._leader_row = self._sysids.index(mission.leader_vehicle.sysid)
         self._follower_rows = np.array(
@@ -647,6 +650,17 @@ class Manager:
         setpoint_due = now >= self._next_setpoint
         if setpoint_due:
             self._next_setpoint = now + 1.0 / self.gcs.rate
+        try:
+            out += self._supervise(now, setpoint_due)
+        except Exception as err:  # a GCS fault must end in a hold, never in a dead GCS
+            out += self._internal_error(err, now)
+        out += self.commands.tick(now)
+        out += self._operator_out
+        self._operator_out = []
+        return out
+
+    def _supervise(self, now: float, setpoint_due: bool) -> list[Outgoing]:
+        out: list[Outgoing] = []
         if self.phase == Phase.CONNECT:
             self._connect(now)
         if self.phase == Phase.PREPARE:
@@ -655,10 +669,29 @@ class Manager:
             out += self._formation(now, setpoint_due)
         if self.phase == Phase.END:
             out += self._end(now, setpoint_due)
-        out += self.commands.tick(now)
-        out += self._operator_out
-        self._operator_out = []
         return out
+
+    def _internal_error(self, err: Exception, now: float) -> list[Outgoing]:
+        """A supervision tick that raised: logged with its traceback, counted, and the
+        flight ended as the failsafes end it — every vehicle told to hold, the phase
+        ``failed`` once they do (or at once, if ending is what failed)."""
+        self.tick_errors += 1
+        if self.tick_errors == 1:
+            log.exception("ground station fault: every vehicle holds")
+        if self.phase in (Phase.DONE, Phase.FAILED):
+            return []
+        self.failed = True
+        self.end_reason = f"ground station fault: {type(err).__name__}: {err}"
+        if self.phase == Phase.END:
+            self._set_phase(Phase.FAILED, now, self.end_reason)
+            return []
+        self.end_action = "hold"
+        self._set_phase(Phase.END, now, f"hold ({self.end_reason})")
+        try:
+            return self._hold_followers(now) + self._end(now, True)
+        except Exception:
+            self._set_phase(Phase.FAILED, now, self.end_reason)
+            return []
 
     def request_reboot(self, sysid: int) -> str:
         """The operator's ``reboot SYSID``: MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN to a disarmed
@@ -1047,7 +1080,7 @@ class Manager:
         if settled or now - self.phase_since > END_TIMEOUT:
             if not settled:
                 log.warning("end action not confirmed by every vehicle after %g s", END_TIMEOUT)
-            self._set_phase(Phase.DONE, now, self.end_reason)
+            self._set_phase(Phase.FAILED if self.failed else Phase.DONE, now, self.end_reason)
         return out
 
     # ---- reporting ----------------------------------------------------------------------
@@ -1086,6 +1119,7 @@ class Manager:
             "attached": sorted(self.attached),
             "rejoined": sorted(self.rejoined),
             "cycle_errors": self.cycle_errors,
+            "tick_errors": self.tick_errors,
             "avoidance": {
                 "cycles": self.avoiding_cycles,
                 "commands_changed": {

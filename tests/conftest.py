@@ -179,6 +179,39 @@ def start_sim(*args: str) -> subprocess.Popen[str]:
     )
 
 
+class GcsProcess:
+    """``python -m gcs MISSION --listen udpin:127.0.0.1:0 ARGS`` as a subprocess (stdin
+    and stdout closed, stderr a text pipe), started and waited for until it listens.
+
+    ``port`` is the port it bound (the OS's choice, so no other socket can hold it);
+    ``lines`` what it logged up to then. Raises AssertionError with its log if it
+    exits first.
+    """
+
+    def __init__(self, mission: Path | str, *args: str, timeout: float = 60.0) -> None:
+        from flights.fleets import die_with_parent
+
+        self.proc = subprocess.Popen(
+            [PYTHON, "-m", "gcs", str(mission), "--listen", "udpin:127.0.0.1:0", *args],
+            cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE, text=True, preexec_fn=die_with_parent,
+        )  # fmt: skip
+        self.lines: list[str] = []
+        deadline = time.monotonic() + timeout
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self.lines.append(line)
+            m = re.search(r"listening on udpin:127\.0\.0\.1:(\d+)", line)
+            if m:
+                self.port = int(m.group(1))
+                return
+            if time.monotonic() > deadline:
+                break
+        self.proc.kill()
+        rest = self.proc.communicate()[1]
+        raise AssertionError(f"the GCS never said where it listens:\n{''.join(self.lines)}{rest}")
+
+
 #: What the CLI prints per vehicle once bound: where it listens (udpin), or where it
 #: sends and the local address it sends from (udpout).
 SOCKET_LINE = re.compile(

@@ -11,16 +11,13 @@ restarted (test_manager, test_real_stacks), a follower's reboot (test_manager).
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
-from conftest import start_sim
+from conftest import GcsProcess, start_sim
 from impairment import Impairment, Relay
 
-from flights.fleets import free_udp_port
 from flights.tlog_figures import figures
 from mission.loader import load_mission
 
@@ -35,20 +32,15 @@ def fly_through(relay_args: dict, tmp_path: Path, during=None) -> tuple[dict, di
     """The paper mission's first DURATION s through a relay; ``during(relay, t0)`` is
     called once the formation phase has started (t0: its monotonic start). Returns the
     GCS summary, the tlog's figures, the GCS's log and the relay's counts."""
-    gcs_port = free_udp_port()
     tlog, summary = tmp_path / "gcs.tlog", tmp_path / "summary.json"
-    gcs = subprocess.Popen(
-        [sys.executable, "-m", "gcs", str(PAPER), "--listen", f"udpin:127.0.0.1:{gcs_port}",
-         "--speedup", f"{SPEEDUP:g}", "--duration", f"{DURATION:g}", "--tlog", str(tlog),
-         "--summary", str(summary), "--quiet"],
-        cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-        text=True,
-    )  # fmt: skip
-    relay = Relay(("127.0.0.1", gcs_port), **relay_args)
+    gcs_run = GcsProcess(PAPER, "--speedup", f"{SPEEDUP:g}", "--duration", f"{DURATION:g}",
+                         "--tlog", str(tlog), "--summary", str(summary), "--quiet")  # fmt: skip
+    gcs = gcs_run.proc
+    relay = Relay(("127.0.0.1", gcs_run.port), **relay_args)
     relay.start()
     sim = start_sim("--mission", str(PAPER), "--connect", f"udpout:127.0.0.1:{relay.port}",
                     "--speedup", f"{SPEEDUP:g}", "--estimate-delay", "2")  # fmt: skip
-    lines = []
+    lines = gcs_run.lines
     try:
         for line in gcs.stderr:
             lines.append(line)
@@ -64,6 +56,7 @@ def fly_through(relay_args: dict, tmp_path: Path, during=None) -> tuple[dict, di
         sim.communicate(timeout=10)
     log = "".join(lines) + rest
     assert gcs.returncode in (0, 1), log[-3000:]
+    assert summary.exists(), f"the GCS exited {gcs.returncode} without a summary:\n{log[-3000:]}"
     mission = replace(load_mission(PAPER), duration=DURATION)
     return json.loads(summary.read_text()), figures(tlog, mission), log, relay.counts
 

@@ -169,6 +169,8 @@ def test_udpin_answers_each_sysid_at_its_own_address_never_broadcast() -> None:
         for sysid, peer in peers.items():
             assert link.address_of(sysid) == peer.address
         assert link.sysids == {1, 2, 3}
+        port = link.local_address[1]
+        assert port != 0 and link.name == f"udpin:{LOOPBACK}:{port}"  # the port it got
 
         # A frame for vehicle 2 first, then one marker each for 1 and 3: loopback keeps
         # each socket's order, so a broadcast copy would reach 1 and 3 before their marker.

@@ -371,6 +371,41 @@ def test_a_failing_cycle_holds_every_follower_within_half_a_second(monkeypatch, 
     assert np.all(np.linalg.norm(rec.at(9.9)["vel"][1:, :2], axis=1) < 0.2)
 
 
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_a_supervision_fault_ends_the_flight_in_a_hold_and_fails_it(flavour, monkeypatch, caplog):
+    """A bug outside the control cycle (here the loss watch raising 5 s into the
+    formation) does not kill the GCS with the followers on their last command: the
+    traceback is logged once, every vehicle gets zero velocity and its hold mode, and the
+    flight ends ``failed`` saying why (exit status 1)."""
+    import gcs.manager
+
+    rec = Recorder()
+    real_watch = gcs.manager.Manager._watch_for_losses
+
+    def failing_watch(self, now):
+        t_rel = rec.rows[-1]["t_rel"] if rec.rows else None
+        if t_rel is not None and t_rel >= 5.0:
+            raise RuntimeError("injected")
+        return real_watch(self, now)
+
+    monkeypatch.setattr(gcs.manager.Manager, "_watch_for_losses", failing_watch)
+    with caplog.at_level("INFO", logger="gcs.manager"):
+        result = fly_offline(short(seconds=20.0), flavour=flavour, on_frame=rec, after=8.0)
+    s = result.summary
+    assert s["phase"] == "failed" and s["tick_errors"] == 1, s["end_reason"]
+    assert s["end_reason"] == "ground station fault: RuntimeError: injected"
+    assert caplog.text.count("ground station fault: every vehicle holds") == 1
+    assert "Traceback" in caplog.text and "injected" in caplog.text
+    assert exit_status(s) == (1, f"the flight did not complete (failed: {s['end_reason']})")
+    assert not np.allclose(rec.at(4.9)["setpoint_vel"][1], 0.0)  # flying before
+    row = rec.at(5.2)
+    for sp, mode in zip(row["setpoint_vel"][1:], row["modes"][1:], strict=True):
+        assert mode == HOLD[flavour] or (sp is not None and np.allclose(sp, 0.0)), (sp, mode)
+    last = rec.rows[-1]
+    assert all(mode == HOLD[flavour] for mode in last["modes"]) and all(last["armed"])
+    assert np.all(np.linalg.norm(last["vel"][:, :2], axis=1) < 0.1)
+
+
 def test_follower_drop_out_is_reported_held_and_rejoins(caplog):
     rec = Recorder()
     gap = (8.0, 11.0)

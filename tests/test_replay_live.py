@@ -36,18 +36,21 @@ def start(*args, log=None, stdout=subprocess.DEVNULL):
     )  # fmt: skip
 
 
-def fly_on_replayed_leader(tmp_path, mission_text, tlog, replay_args=(), sim_args=()):
-    """Run GCS, simulated followers and the replayed leader; returns the GCS summary and tlog."""
+def fly_on_replayed_leader(
+    tmp_path, mission_text, tlog, replay_args=(), sim_args=(), speedup=SPEEDUP
+):
+    """Run GCS, simulated followers and the replayed leader, all at ``speedup``; returns
+    the GCS summary and tlog."""
     port = free_udp_port()
     mission = tmp_path / "mission.yaml"
     mission.write_text(mission_text.replace("PORT", str(port)))
-    k = str(SPEEDUP)
+    k = f"{speedup:g}"
     gcs = start("-m", "gcs", str(mission), "--speedup", k, "--quiet", "--summary",
                 str(tmp_path / "summary.json"), "--tlog", str(tmp_path / "gcs.tlog"),
                 log=tmp_path / "gcs.log")  # fmt: skip
     followers = start("-m", "vehicle_sim", "--mission", str(mission), "--sysids", "2,3,4,5",
                       "--speedup", k, *sim_args, stdout=subprocess.PIPE)  # fmt: skip
-    # at 10x a second of start-up is 10 s of flight: play the leader once the followers fly
+    # sped up, a second of start-up is many s of flight: play the leader once they fly
     for line in followers.stdout:
         if line.startswith("vehicle_sim: sysid 5 "):
             break
@@ -81,7 +84,9 @@ def test_followers_form_on_a_replayed_leader_as_in_a_live_flight(tmp_path):
         PAPER.read_text(),
         "leader:\n  mode: external\nduration: 50\ngcs:\n  links: [udpin:127.0.0.1:PORT]\n",
     )
-    summary, _ = fly_on_replayed_leader(tmp_path, text, tmp_path / "leader.tlog")
+    # at 5x, not 10x: the mission's stale_timeout (0.5 s of flight) is then 0.1 wall s, and
+    # a replay stalled longer by a busy machine is a stale leader, so a hold, so 1 m lost
+    summary, _ = fly_on_replayed_leader(tmp_path, text, tmp_path / "leader.tlog", speedup=5)
     assert summary["phase"] == "done"
     f = summary["formation"]
     # the live flight's figures (tests/test_flight_udp.py)

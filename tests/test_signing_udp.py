@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from conftest import start_sim
+from conftest import GcsProcess, start_sim
 from impairment import Relay, bound
 
 from mission.wire import FrameEncoder, Signing, mavlink
@@ -30,22 +30,15 @@ PASSPHRASE = "formation-gcs test key"
 def test_a_signed_flight_refuses_forgeries_replays_and_unsigned_commands(tmp_path: Path) -> None:
     key_file = tmp_path / "fleet.key"
     key_file.write_text(PASSPHRASE + "\n")
-    gcs_port = free_port()
-    gcs_addr = ("127.0.0.1", gcs_port)
     summary = tmp_path / "summary.json"
-    gcs = subprocess.Popen(
-        [sys.executable, "-m", "gcs", str(PAIR), "--listen", f"udpin:127.0.0.1:{gcs_port}",
-         "--speedup", "5", "--signing-key", str(key_file), "--summary", str(summary),
-         "--quiet"],
-        cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True,
-    )  # fmt: skip
+    gcs_run = GcsProcess(PAIR, "--speedup", "5", "--signing-key", str(key_file),
+                         "--summary", str(summary), "--quiet")  # fmt: skip
+    gcs, gcs_addr = gcs_run.proc, ("127.0.0.1", gcs_run.port)
     relay = Relay(gcs_addr)
     relay.start()
     forger = bound()
     sim = None
     try:
-        time.sleep(1.0)
         unsigned, wrong_key = FrameEncoder(1, 1), FrameEncoder(1, 1, Signing(bytes(32)))
         far = mavlink.MAVLink_local_position_ned_message(1000, 50.0, 50.0, -3.0, 0, 0, 0)
         hb = mavlink.MAVLink_heartbeat_message(
@@ -81,6 +74,7 @@ def test_a_signed_flight_refuses_forgeries_replays_and_unsigned_commands(tmp_pat
             sim.terminate()
             sim.communicate(timeout=10)
         forger.close()
+    err = "".join(gcs_run.lines) + err
     assert gcs.returncode == 0, err[-3000:]
     result = json.loads(summary.read_text())
     assert result["phase"] == "done" and result["lost"] == []
