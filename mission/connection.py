@@ -52,6 +52,13 @@ ACCEPTED_FORMS = (
     f"or DEVICE (baud {DEFAULT_BAUD}) where DEVICE is /dev/... or COMn"
 )
 
+#: The accepted forms' outline as a regular expression (for the mission's JSON Schema:
+#: editors flag a string that cannot be a connection; parse_connection has the last word).
+CONNECTION_PATTERN = (
+    r"^(?:(?:[Uu][Dd][Pp](?:[Ii][Nn]|[Oo][Uu][Tt])?|[Tt][Cc][Pp](?:[Ii][Nn])?):.+:[0-9]+"
+    r"|/dev/.+|[Cc][Oo][Mm][0-9]+(?:[:,][0-9]+)?)$"
+)
+
 _HOSTNAME_LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
 _IPV4_LIKE = re.compile(r"^[0-9.]+$")
 _IPV6 = re.compile(r"^[0-9A-Fa-f:.]+(%[A-Za-z0-9_.-]+)?$")

@@ -23,13 +23,19 @@ import math
 import os
 import re
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn, TypeVar
+from typing import Any, Generic, NoReturn, TypeVar
 
 import numpy as np
 import yaml
 
-from mission.connection import ConnectionStringError, parse_connection
+from mission.connection import (
+    ACCEPTED_FORMS,
+    CONNECTION_PATTERN,
+    ConnectionStringError,
+    parse_connection,
+)
 from mission.geo import Geodetic
 from mission.model import (
     END_ACTIONS,
@@ -66,39 +72,6 @@ LEADER_MODES = ("scripted", "external")
 TURN_DIRECTIONS = ("right", "left")
 #: Key shown for problems with the file as a whole (unreadable, YAML syntax, not a mapping).
 FILE_KEY = "(file)"
-
-_TOP_KEYS = (
-    "name", "description", "reference", "duration", "end_action",
-    "vehicles", "formation", "leader", "gcs", "environment",
-)  # fmt: skip
-_REFERENCE_KEYS = ("lat", "lon", "alt")
-_VEHICLE_KEYS = (
-    "name", "sysid", "role", "slot", "start", "origin", "flavour", "frame", "connection",
-)  # fmt: skip
-_FORMATION_KEYS = (
-    "gains", "max_speed", "max_accel", "approach_accel", "response_time", "max_climb",
-    "integrator_limit", "integrator_zone", "course", "course_rate_window", "course_tau",
-    "estimate_tau", "accel_feedforward", "lead_time", "yaw", "min_spacing", "position_filter",
-    "min_separation", "separation_margin", "avoid_horizon", "avoid_range", "reassign",
-    "reassign_turn",
-)  # fmt: skip
-_GAINS_KEYS = ("forward", "lateral", "vertical")
-_PI_KEYS = ("kp", "ki")
-_COURSE_KEYS = ("trust_speed", "freeze_speed", "max_rate")
-_LEADER_KEYS = ("mode", "heading", "segments")
-_SEGMENT_KEYS = {
-    "hold": ("type", "duration", "label"),
-    "constant": ("type", "duration", "velocity", "label"),
-    "accelerate": ("type", "duration", "forward", "right", "label"),
-    "turn": ("type", "duration", "rate", "radius", "direction", "ramp", "label"),
-}
-_ENVIRONMENT_KEYS = ("wind", "noise", "latency", "loss", "seed")
-_WIND_KEYS = ("speed", "from", "gusts", "gust_length", "gust_field")
-_NOISE_KEYS = ("position", "velocity", "correlation")
-_GCS_KEYS = (
-    "links", "sysid", "rate", "telemetry_rate", "stale_timeout", "leader_coast",
-    "connect_timeout", "prepare_timeout", "setpoint_loss",
-)  # fmt: skip
 
 #: Leader speeds below this are "stopped" for the profile checks, m/s.
 
@@ -290,6 +263,19 @@ def _choices(options: Sequence[str]) -> str:
     return ", ".join(options)
 
 
+class _Conv(Generic[T]):
+    """A value's rule: ``conv(value, key)`` checks a YAML value (raising _Invalid, which
+    names ``key``) and returns it typed; ``schema`` is the same rule in JSON Schema, for
+    editors (mission/schema.py)."""
+
+    def __init__(self, check: Callable[[object, str], T], schema: dict[str, Any]) -> None:
+        self.check = check
+        self.schema = schema
+
+    def __call__(self, value: object, key: str) -> T:
+        return self.check(value, key)
+
+
 def _number(value: object, key: str) -> float:
     """A finite real number (YAML int or float, not a boolean), as float."""
     if isinstance(value, bool) or not isinstance(value, int | float):
@@ -310,7 +296,7 @@ def _num(
     lt: float | None = None,
     le: float | None = None,
     unit: str = "",
-) -> Callable[[object, str], float]:
+) -> _Conv[float]:
     """Converter: a finite number within the given bounds."""
     bounds = [
         f"{op} {_fmt(b)}"
@@ -330,10 +316,16 @@ def _num(
             raise _Invalid(key, f"must be {' and '.join(bounds)}{suffix}, got {_fmt(f)}")
         return f
 
-    return conv
+    schema: dict[str, Any] = {"type": "number", "description": unit} if unit else {"type": "number"}
+    for word, bound in (
+        ("exclusiveMinimum", gt), ("minimum", ge), ("exclusiveMaximum", lt), ("maximum", le),
+    ):  # fmt: skip
+        if bound is not None:
+            schema[word] = bound
+    return _Conv(conv, schema)
 
 
-def _int(lo: int, hi: int) -> Callable[[object, str], int]:
+def _int(lo: int, hi: int) -> _Conv[int]:
     """Converter: an integer (not a float, not a boolean) in lo..hi."""
 
     def conv(value: object, key: str) -> int:
@@ -344,10 +336,10 @@ def _int(lo: int, hi: int) -> Callable[[object, str], int]:
             raise _Invalid(key, f"must be an integer {lo}..{hi}, got {shown}")
         return value
 
-    return conv
+    return _Conv(conv, {"type": "integer", "minimum": lo, "maximum": hi})
 
 
-def _text(value: object, key: str) -> str:
+def _check_text(value: object, key: str) -> str:
     """A non-empty string."""
     if not isinstance(value, str):
         raise _Invalid(key, f"must be a string, got {_describe(value)}")
@@ -356,14 +348,18 @@ def _text(value: object, key: str) -> str:
     return value
 
 
-def _any_text(value: object, key: str) -> str:
+def _check_any_text(value: object, key: str) -> str:
     """A string, possibly empty."""
     if not isinstance(value, str):
         raise _Invalid(key, f"must be a string, got {_describe(value)}")
     return value
 
 
-def _choice(options: Sequence[str]) -> Callable[[object, str], str]:
+_text = _Conv(_check_text, {"type": "string", "pattern": r"\S"})
+_any_text = _Conv(_check_any_text, {"type": "string"})
+
+
+def _choice(options: Sequence[str]) -> _Conv[str]:
     """Converter: one of the allowed strings."""
 
     def conv(value: object, key: str) -> str:
@@ -372,16 +368,19 @@ def _choice(options: Sequence[str]) -> Callable[[object, str], str]:
             raise _Invalid(key, f"must be one of {_choices(options)}; got {got}")
         return value
 
-    return conv
+    return _Conv(conv, {"enum": list(options)})
 
 
-def _boolean(value: object, key: str) -> bool:
+def _check_boolean(value: object, key: str) -> bool:
     if not isinstance(value, bool):
         raise _Invalid(key, f"must be true or false, got {_describe(value)}")
     return value
 
 
-def _vector(names: Sequence[str], unit: str) -> Callable[[object, str], tuple[float, ...]]:
+_boolean = _Conv(_check_boolean, {"type": "boolean"})
+
+
+def _vector(names: Sequence[str], unit: str) -> _Conv[tuple[float, ...]]:
     """Converter: a list of len(names) finite numbers, as a tuple of floats."""
     form = "[" + ", ".join(names) + "]"
 
@@ -390,10 +389,15 @@ def _vector(names: Sequence[str], unit: str) -> Callable[[object, str], tuple[fl
             raise _Invalid(key, f"must be a list {form} ({unit}), got {_describe(value)}")
         return tuple(_number(x, f"{key}[{i}]") for i, x in enumerate(value))
 
-    return conv
+    n = len(names)
+    return _Conv(
+        conv,
+        {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n,
+         "description": f"{form} {unit}"},
+    )  # fmt: skip
 
 
-def _connection(value: object, key: str) -> str:
+def _check_connection(value: object, key: str) -> str:
     """A connection string, returned in canonical form."""
     if not isinstance(value, str):
         raise _Invalid(key, f"must be a connection string, got {_describe(value)}")
@@ -403,16 +407,190 @@ def _connection(value: object, key: str) -> str:
         raise _Invalid(key, str(exc)) from None
 
 
+_connection = _Conv(
+    _check_connection,
+    {"type": "string", "pattern": CONNECTION_PATTERN, "description": ACCEPTED_FORMS},
+)
+
+
+# --------------------------------------------------------------------------- the keys
+
+
+@dataclass(frozen=True)
+class _ListOf:
+    """A list key: of mappings (a _Section or _Tagged) or of values (a _Conv); ``what``
+    says what it lists, for messages; it may not be empty."""
+
+    item: _Section | _Tagged | _Conv[Any]
+    what: str
+
+
+@dataclass(frozen=True)
+class _Section:
+    """A mapping's keys, in the order messages list them: each a value (_Conv), a nested
+    mapping (_Section, which may be left empty or null) or a list (_ListOf)."""
+
+    entries: dict[str, _Conv[Any] | _Section | _ListOf]
+    required: tuple[str, ...] = ()
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        return tuple(self.entries)
+
+
+@dataclass(frozen=True)
+class _Tagged:
+    """A mapping whose ``tag`` key's value picks its keys (a leader segment's type)."""
+
+    tag: str
+    kinds: dict[str, _Section]
+
+
+_REFERENCE = _Section(
+    {
+        "lat": _num(ge=-90, le=90, unit="deg"),
+        "lon": _num(ge=-180, le=180, unit="deg"),
+        "alt": _num(ge=-500, le=20000, unit="m AMSL"),
+    },
+    required=("lat", "lon", "alt"),
+)
+_VEHICLE = _Section(
+    {
+        "name": _text,
+        "sysid": _int(1, 254),
+        "role": _choice(ROLES),
+        "slot": _vector(("forward", "right", "down"), "m"),
+        "start": _vector(("north", "east", "down"), "m, common frame NED"),
+        "origin": _vector(("north", "east", "down"), "m"),
+        "flavour": _choice(FLAVOURS),
+        "frame": _choice(FRAMES),
+        "connection": _connection,
+    },
+    required=("name", "sysid", "role"),
+)
+_PI = _Section({"kp": _num(gt=0, unit="1/s"), "ki": _num(ge=0, unit="1/s²")})
+_FORMATION = _Section(
+    {
+        "gains": _Section(
+            {"forward": _PI, "lateral": _PI, "vertical": _Section({"kp": _num(gt=0, unit="1/s")})}
+        ),
+        "max_speed": _num(gt=0, unit="m/s"),
+        "max_accel": _num(gt=0, unit="m/s²"),
+        "approach_accel": _num(gt=0, unit="m/s²"),
+        "response_time": _num(ge=0, le=2, unit="s"),
+        "max_climb": _num(gt=0, unit="m/s"),
+        "integrator_limit": _num(ge=0, unit="m·s"),
+        "integrator_zone": _num(gt=0, unit="m"),
+        "course": _Section(
+            {
+                "trust_speed": _num(gt=0, unit="m/s"),
+                "freeze_speed": _num(ge=0, unit="m/s"),
+                "max_rate": _num(gt=0, unit="deg/s"),
+            }
+        ),
+        "course_rate_window": _num(ge=0, le=3, unit="s"),
+        "course_tau": _num(ge=0, le=5, unit="s"),
+        "estimate_tau": _num(gt=0, unit="s"),
+        "accel_feedforward": _boolean,
+        "lead_time": _num(ge=0, le=1, unit="s"),
+        "yaw": _choice(YAW_MODES),
+        "min_spacing": _num(gt=0, unit="m"),
+        "position_filter": _num(ge=0, le=2, unit="s"),
+        "min_separation": _num(gt=0, unit="m"),
+        "separation_margin": _num(ge=0, unit="m"),
+        "avoid_horizon": _num(gt=0, le=10, unit="s"),
+        "avoid_range": _num(gt=0, unit="m"),
+        "reassign": _boolean,
+        "reassign_turn": _num(gt=0, le=180, unit="deg"),
+    }
+)
+_SEGMENT = _Tagged(
+    "type",
+    {
+        kind: _Section({"type": _choice((kind,)), "duration": _num(gt=0, unit="s"), **keys,
+                        "label": _text},
+                       required=("type", "duration"))
+        for kind, keys in (
+            ("hold", {}),
+            ("constant", {"velocity": _vector(("forward", "right"), "m/s")}),
+            ("accelerate", {"forward": _num(unit="m/s²"), "right": _num(unit="m/s²")}),
+            ("turn", {"rate": _num(unit="deg/s"), "radius": _num(gt=0, unit="m"),
+                      "direction": _choice(TURN_DIRECTIONS), "ramp": _num(ge=0, unit="s")}),
+        )
+    },
+)  # fmt: skip
+_LEADER = _Section(
+    {
+        "mode": _choice(LEADER_MODES),
+        "heading": _num(unit="deg"),
+        "segments": _ListOf(_SEGMENT, "segments (mappings with type and duration)"),
+    }
+)
+_GCS = _Section(
+    {
+        "links": _ListOf(_connection, "connection strings, e.g. [udpin:0.0.0.0:14550]"),
+        "sysid": _int(1, 255),
+        "rate": _num(gt=0, le=100, unit="Hz"),
+        "telemetry_rate": _num(gt=0, le=100, unit="Hz"),
+        "stale_timeout": _num(gt=0, unit="s"),
+        "leader_coast": _num(ge=0, unit="s"),
+        "connect_timeout": _num(ge=0, unit="s"),
+        "prepare_timeout": _num(ge=0, unit="s"),
+        "setpoint_loss": _choice(LOSS_ACTIONS),
+    }
+)
+_ENVIRONMENT = _Section(
+    {
+        "wind": _Section(
+            {
+                "speed": _num(ge=0, le=20, unit="m/s"),
+                "from": _num(ge=0, lt=360, unit="deg"),
+                "gusts": _num(ge=0, le=10, unit="m/s"),
+                "gust_length": _num(gt=0, unit="m"),
+                "gust_field": _choice(GUST_FIELDS),
+            }
+        ),
+        "noise": _Section(
+            {
+                "position": _num(ge=0, le=10, unit="m"),
+                "velocity": _num(ge=0, le=10, unit="m/s"),
+                "correlation": _num(ge=0, unit="s"),
+            }
+        ),
+        "latency": _num(ge=0, le=5, unit="s"),
+        "loss": _num(ge=0, lt=1, unit="(0..1, a fraction)"),
+        "seed": _int(0, 2**32 - 1),
+    }
+)
+#: The whole file: every key, its rule, what is required (mission/schema.py makes the
+#: JSON Schema of it).
+MISSION = _Section(
+    {
+        "name": _text,
+        "description": _any_text,
+        "reference": _REFERENCE,
+        "duration": _num(gt=0, unit="s"),
+        "end_action": _choice(END_ACTIONS),
+        "vehicles": _ListOf(_VEHICLE, "vehicles (mappings with name, sysid, role, ...)"),
+        "formation": _FORMATION,
+        "leader": _LEADER,
+        "gcs": _GCS,
+        "environment": _ENVIRONMENT,
+    },
+    required=("name", "vehicles"),
+)
+
+
 class _Map:
-    """One YAML mapping being read: unknown and missing keys are reported on creation."""
+    """One YAML mapping being read against its _Section: unknown and missing keys are
+    reported on creation, and each key is read with its section's rule."""
 
     def __init__(
         self,
         errs: _Errors,
         data: dict[Any, Any],
         prefix: str,
-        allowed: Sequence[str],
-        required: Sequence[str] = (),
+        section: _Section,
         *,
         what: str = "",
         missing_hint: dict[str, str] | None = None,
@@ -420,6 +598,8 @@ class _Map:
         self.errs = errs
         self.data = data
         self.prefix = prefix
+        self.section = section
+        allowed = section.keys
         for k in data:
             if k in allowed:
                 continue
@@ -437,7 +617,7 @@ class _Map:
                 + (f" (did you mean {hint[0]!r}?)" if hint else "")
                 + f"; allowed keys: {_choices(allowed)}",
             )
-        for k in required:
+        for k in section.required:
             if k not in data:
                 hint = (missing_hint or {}).get(k, "")
                 errs.add(self.key(k), "required key missing" + (f": {hint}" if hint else ""))
@@ -448,8 +628,10 @@ class _Map:
     def has(self, name: str) -> bool:
         return name in self.data
 
-    def read(self, name: str, conv: Callable[[object, str], T], default: T) -> T:
-        """The converted value of ``name``, or ``default`` when absent or wrong (recorded)."""
+    def read(self, name: str, default: T) -> T:
+        """The value of ``name`` by its rule, or ``default`` when absent or wrong (recorded)."""
+        conv = self.section.entries[name]
+        assert isinstance(conv, _Conv), name
         if name not in self.data:
             return default
         try:
@@ -462,8 +644,10 @@ class _Map:
         """True when ``name`` is present and had no problem."""
         return name in self.data and not self.errs.failed(self.key(name))
 
-    def sub(self, name: str, allowed: Sequence[str], required: Sequence[str] = ()) -> _Map | None:
+    def sub(self, name: str) -> _Map | None:
         """A nested mapping (null counts as empty), or None when absent or not a mapping."""
+        section = self.section.entries[name]
+        assert isinstance(section, _Section), name
         if name not in self.data:
             return None
         value = self.data[name]
@@ -472,18 +656,22 @@ class _Map:
         if not isinstance(value, dict):
             self.errs.add(
                 self.key(name),
-                f"must be a mapping with keys {_choices(allowed)}, got {_describe(value)}",
+                f"must be a mapping with keys {_choices(section.keys)}, got {_describe(value)}",
             )
             return None
-        return _Map(self.errs, value, self.key(name), allowed, required)
+        return _Map(self.errs, value, self.key(name), section)
 
-    def items(self, name: str, what: str) -> list[Any] | None:
+    def items(self, name: str) -> list[Any] | None:
         """A list value, or None (recorded) when it is not a list."""
+        listed = self.section.entries[name]
+        assert isinstance(listed, _ListOf), name
         if name not in self.data:
             return None
         value = self.data[name]
         if not isinstance(value, list):
-            self.errs.add(self.key(name), f"must be a list of {what}, got {_describe(value)}")
+            self.errs.add(
+                self.key(name), f"must be a list of {listed.what}, got {_describe(value)}"
+            )
             return None
         return value
 
@@ -507,14 +695,14 @@ def parse_mission(data: object, path: str | os.PathLike[str] | None = None) -> M
         )
         raise MissionError(path, FILE_KEY, problem)
     top = _Map(
-        errs, data, "", _TOP_KEYS, ("name", "vehicles"),
+        errs, data, "", MISSION,
         missing_hint={"vehicles": "a mission lists its vehicles (at least the leader)"},
     )  # fmt: skip
-    name = top.read("name", _text, "")
-    description = top.read("description", _any_text, "")
+    name = top.read("name", "")
+    description = top.read("description", "")
     reference = _reference(top)
-    duration = top.read("duration", _num(gt=0, unit="s"), None)
-    end_action = top.read("end_action", _choice(END_ACTIONS), "hold")
+    duration = top.read("duration", None)
+    end_action = top.read("end_action", "hold")
     formation = _formation(top)
     vehicles = _vehicles(
         top, None if errs.failed("formation.min_spacing") else formation.min_spacing
@@ -577,37 +765,35 @@ def _in_file_order(items: list[tuple[str, str]], data: dict[Any, Any]) -> list[t
 
 
 def _reference(top: _Map) -> Geodetic | None:
-    m = top.sub("reference", _REFERENCE_KEYS, _REFERENCE_KEYS)
+    m = top.sub("reference")
     if m is None:
         return None
-    lat = m.read("lat", _num(ge=-90, le=90, unit="deg"), 0.0)
-    lon = m.read("lon", _num(ge=-180, le=180, unit="deg"), 0.0)
-    alt = m.read("alt", _num(ge=-500, le=20000, unit="m AMSL"), 0.0)
+    lat = m.read("lat", 0.0)
+    lon = m.read("lon", 0.0)
+    alt = m.read("alt", 0.0)
     return Geodetic(lat, lon, alt)
 
 
 def _formation(top: _Map) -> Formation:
     d = Formation()
-    m = top.sub("formation", _FORMATION_KEYS)
+    m = top.sub("formation")
     if m is None:
         return d
     forward, lateral, vertical_kp = d.forward, d.lateral, d.vertical_kp
-    g = m.sub("gains", _GAINS_KEYS)
+    g = m.sub("gains")
     if g is not None:
         forward = _pi_gains(g, "forward", d.forward)
         lateral = _pi_gains(g, "lateral", d.lateral)
-        v = g.sub("vertical", ("kp",))
+        v = g.sub("vertical")
         if v is not None:
-            vertical_kp = v.read("kp", _num(gt=0, unit="1/s"), d.vertical_kp)
+            vertical_kp = v.read("kp", d.vertical_kp)
     trust, freeze = d.course_trust_speed, d.course_freeze_speed
     max_rate = d.course_max_rate
-    c = m.sub("course", _COURSE_KEYS)
+    c = m.sub("course")
     if c is not None:
-        trust = c.read("trust_speed", _num(gt=0, unit="m/s"), trust)
-        freeze = c.read("freeze_speed", _num(ge=0, unit="m/s"), freeze)
-        max_rate = math.radians(
-            c.read("max_rate", _num(gt=0, unit="deg/s"), math.degrees(max_rate))
-        )
+        trust = c.read("trust_speed", trust)
+        freeze = c.read("freeze_speed", freeze)
+        max_rate = math.radians(c.read("max_rate", math.degrees(max_rate)))
         if not m.errs.failed("formation.course") and freeze >= trust:
             given = "freeze_speed" if c.has("freeze_speed") else "trust_speed"
             m.errs.add(
@@ -616,9 +802,9 @@ def _formation(top: _Map) -> Formation:
                 f"({_fmt(trust)} m/s): the course is trusted above trust_speed and frozen "
                 "below freeze_speed (hysteresis)",
             )
-    min_spacing = m.read("min_spacing", _num(gt=0, unit="m"), d.min_spacing)
-    min_separation = m.read("min_separation", _num(gt=0, unit="m"), d.min_separation)
-    margin = m.read("separation_margin", _num(ge=0, unit="m"), d.separation_margin)
+    min_spacing = m.read("min_spacing", d.min_spacing)
+    min_separation = m.read("min_separation", d.min_separation)
+    margin = m.read("separation_margin", d.separation_margin)
     bad = ("formation.min_spacing", "formation.min_separation", "formation.separation_margin")
     if not any(m.errs.failed(k) for k in bad) and min_separation + margin >= min_spacing:
         m.errs.add(
@@ -627,55 +813,39 @@ def _formation(top: _Map) -> Formation:
             f"below min_spacing ({_fmt(min_spacing)} m): followers in their slots would be "
             "pushed apart by the safety filter",
         )
+    #: keys read as they are, into the model field of the same name
+    same = (
+        "max_speed", "max_accel", "approach_accel", "response_time", "max_climb",
+        "integrator_limit", "integrator_zone", "estimate_tau", "course_tau",
+        "accel_feedforward", "lead_time", "course_rate_window", "yaw", "position_filter",
+        "avoid_horizon", "avoid_range", "reassign",
+    )  # fmt: skip
     return Formation(
         forward=forward,
         lateral=lateral,
         vertical_kp=vertical_kp,
-        max_speed=m.read("max_speed", _num(gt=0, unit="m/s"), d.max_speed),
-        max_accel=m.read("max_accel", _num(gt=0, unit="m/s²"), d.max_accel),
-        approach_accel=m.read("approach_accel", _num(gt=0, unit="m/s²"), d.approach_accel),
-        response_time=m.read("response_time", _num(ge=0, le=2, unit="s"), d.response_time),
-        max_climb=m.read("max_climb", _num(gt=0, unit="m/s"), d.max_climb),
-        integrator_limit=m.read("integrator_limit", _num(ge=0, unit="m·s"), d.integrator_limit),
-        integrator_zone=m.read("integrator_zone", _num(gt=0, unit="m"), d.integrator_zone),
         course_trust_speed=trust,
         course_freeze_speed=freeze,
         course_max_rate=max_rate,
-        estimate_tau=m.read("estimate_tau", _num(gt=0, unit="s"), d.estimate_tau),
-        course_tau=m.read("course_tau", _num(ge=0, le=5, unit="s"), d.course_tau),
-        accel_feedforward=m.read("accel_feedforward", _boolean, d.accel_feedforward),
-        lead_time=m.read("lead_time", _num(ge=0, le=1, unit="s"), d.lead_time),
-        course_rate_window=m.read(
-            "course_rate_window", _num(ge=0, le=3, unit="s"), d.course_rate_window
-        ),
-        yaw=m.read("yaw", _choice(YAW_MODES), d.yaw),
         min_spacing=min_spacing,
-        position_filter=m.read("position_filter", _num(ge=0, le=2, unit="s"), d.position_filter),
         min_separation=min_separation,
         separation_margin=margin,
-        avoid_horizon=m.read("avoid_horizon", _num(gt=0, le=10, unit="s"), d.avoid_horizon),
-        avoid_range=m.read("avoid_range", _num(gt=0, unit="m"), d.avoid_range),
-        reassign=m.read("reassign", _boolean, d.reassign),
-        reassign_turn=math.radians(
-            m.read("reassign_turn", _num(gt=0, le=180, unit="deg"), math.degrees(d.reassign_turn))
-        ),
+        reassign_turn=math.radians(m.read("reassign_turn", math.degrees(d.reassign_turn))),
+        **{key: m.read(key, getattr(d, key)) for key in same},
     )
 
 
 def _pi_gains(g: _Map, name: str, default: Gains) -> Gains:
-    m = g.sub(name, _PI_KEYS)
+    m = g.sub(name)
     if m is None:
         return default
-    return Gains(
-        kp=m.read("kp", _num(gt=0, unit="1/s"), default.kp),
-        ki=m.read("ki", _num(ge=0, unit="1/s²"), default.ki),
-    )
+    return Gains(kp=m.read("kp", default.kp), ki=m.read("ki", default.ki))
 
 
 def _vehicles(top: _Map, min_spacing: float | None) -> list[tuple[int, Vehicle]]:
     """The vehicles that parsed, with their index in the list, after the cross-checks."""
     errs = top.errs
-    items = top.items("vehicles", "vehicles (mappings with name, sysid, role, ...)")
+    items = top.items("vehicles")
     if items is None:
         return []
     if not items:
@@ -804,9 +974,9 @@ def _vehicle(errs: _Errors, item: object, prefix: str) -> Vehicle | None:
             f"got {_describe(item)}",
         )
         return None
-    m = _Map(errs, item, prefix, _VEHICLE_KEYS, ("name", "sysid", "role"))
-    name = m.read("name", _text, "")
-    start = m.read("start", _vector(("north", "east", "down"), "m, common frame NED"), None)
+    m = _Map(errs, item, prefix, _VEHICLE)
+    name = m.read("name", "")
+    start = m.read("start", None)
     if start is not None and not start[2] < 0:
         errs.add(
             m.key("start"),
@@ -815,14 +985,14 @@ def _vehicle(errs: _Errors, item: object, prefix: str) -> Vehicle | None:
         )
     return Vehicle(
         name=name,
-        sysid=m.read("sysid", _int(1, 254), 0),
-        role=m.read("role", _choice(ROLES), "follower"),
-        slot=_vec3(m.read("slot", _vector(("forward", "right", "down"), "m"), None)),
+        sysid=m.read("sysid", 0),
+        role=m.read("role", "follower"),
+        slot=_vec3(m.read("slot", None)),
         start=_vec3(start),
-        origin=_vec3(m.read("origin", _vector(("north", "east", "down"), "m"), None)),
-        flavour=m.read("flavour", _choice(FLAVOURS), "ardupilot"),
-        frame=m.read("frame", _choice(FRAMES), "x"),
-        connection=m.read("connection", _connection, None),
+        origin=_vec3(m.read("origin", None)),
+        flavour=m.read("flavour", "ardupilot"),
+        frame=m.read("frame", "x"),
+        connection=m.read("connection", None),
     )
 
 
@@ -833,14 +1003,14 @@ def _vec3(v: tuple[float, ...] | None) -> Vec3 | None:
 def _leader(top: _Map, max_speed: float | None) -> tuple[Leader, LeaderProfile | None]:
     """The leader section, and its profile when it is scripted and flyable."""
     errs = top.errs
-    m = top.sub("leader", _LEADER_KEYS)
+    m = top.sub("leader")
     if m is None and top.has("leader"):
         return Leader(), None  # not a mapping: reported
     if m is None:
-        m = _Map(errs, {}, "leader", _LEADER_KEYS)
-    mode = m.read("mode", _choice(LEADER_MODES), "scripted")
-    heading_deg = m.read("heading", _num(unit="deg"), 0.0)
-    items = m.items("segments", "segments (mappings with type and duration)")
+        m = _Map(errs, {}, "leader", _LEADER)
+    mode = m.read("mode", "scripted")
+    heading_deg = m.read("heading", 0.0)
+    items = m.items("segments")
     segments: list[Segment] = []
     profile = None
     if mode == "external" and m.has("segments") and not errs.failed("leader.mode"):
@@ -877,25 +1047,25 @@ def _segment(errs: _Errors, item: object, prefix: str) -> Segment | None:
         errs.add(f"{prefix}.type", f"required key missing: one of {_choices(SEGMENT_KINDS)}")
         return None
     kind = item["type"]
-    if not isinstance(kind, str) or kind not in _SEGMENT_KEYS:
+    if not isinstance(kind, str) or kind not in _SEGMENT.kinds:
         got = repr(kind) if isinstance(kind, str) else _describe(kind)
         errs.add(
             f"{prefix}.type",
             f"unknown segment type {got}; allowed: {_choices(SEGMENT_KINDS)}",
         )
         return None
-    m = _Map(errs, item, prefix, _SEGMENT_KEYS[kind], ("duration",), what=f" for a {kind} segment")
-    duration = m.read("duration", _num(gt=0, unit="s"), 1.0)
-    label = m.read("label", _text, "")
+    m = _Map(errs, item, prefix, _SEGMENT.kinds[kind], what=f" for a {kind} segment")
+    duration = m.read("duration", 1.0)
+    label = m.read("label", "")
     if kind == "hold":
         return Segment(kind, duration, label=label or "hold")
     if kind == "constant":
-        velocity = m.read("velocity", _vector(("forward", "right"), "m/s"), None)
+        velocity = m.read("velocity", None)
         vel2 = None if velocity is None else (velocity[0], velocity[1])
         return Segment(kind, duration, velocity=vel2, label=label or "uniform")
     if kind == "accelerate":
-        forward = m.read("forward", _num(unit="m/s²"), 0.0)
-        right = m.read("right", _num(unit="m/s²"), 0.0)
+        forward = m.read("forward", 0.0)
+        right = m.read("right", 0.0)
         if forward == 0 and right == 0 and not errs.failed(prefix):
             errs.add(
                 prefix,
@@ -910,7 +1080,7 @@ def _segment(errs: _Errors, item: object, prefix: str) -> Segment | None:
             )  # fmt: skip
         return Segment(kind, duration, accel=(forward, right), label=label)
     # turn
-    ramp = m.read("ramp", _num(ge=0, unit="s"), 0.0)
+    ramp = m.read("ramp", 0.0)
     if ramp > duration / 2 and not errs.failed(m.key("ramp")):
         errs.add(m.key("ramp"), f"must be at most half the duration ({_fmt(duration / 2)} s)")
     has_rate, has_radius = m.has("rate"), m.has("radius")
@@ -930,15 +1100,15 @@ def _segment(errs: _Errors, item: object, prefix: str) -> Segment | None:
                 "direction is only for a turn given by radius; with rate, its sign gives "
                 "the direction (+ = right, - = left)",
             )
-        rate = m.read("rate", _num(unit="deg/s"), 1.0)
+        rate = m.read("rate", 1.0)
         if rate == 0 and not errs.failed(m.key("rate")):
             errs.add(m.key("rate"), "must not be 0 (use a constant segment to fly straight)")
         return Segment(
             kind, duration, rate=math.radians(rate), ramp=ramp,
             direction="right" if rate >= 0 else "left", label=label or "turn",
         )  # fmt: skip
-    radius = m.read("radius", _num(gt=0, unit="m"), 1.0)
-    direction = m.read("direction", _choice(TURN_DIRECTIONS), "right")
+    radius = m.read("radius", 1.0)
+    direction = m.read("direction", "right")
     return Segment(
         kind, duration, radius=radius, direction=direction, ramp=ramp, label=label or "turn"
     )
@@ -1013,44 +1183,42 @@ def _check_speed(errs: _Errors, key: str, speed: float, max_speed: float | None)
 
 def _environment(top: _Map) -> Environment:
     d = Environment()
-    m = top.sub("environment", _ENVIRONMENT_KEYS)
+    m = top.sub("environment")
     if m is None:
         return d
     wind, noise = d.wind, d.noise
-    w = m.sub("wind", _WIND_KEYS)
+    w = m.sub("wind")
     if w is not None:
         wind = Wind(
-            speed=w.read("speed", _num(ge=0, le=20, unit="m/s"), wind.speed),
-            direction=math.radians(
-                w.read("from", _num(ge=0, lt=360, unit="deg"), math.degrees(wind.direction))
-            ),
-            gusts=w.read("gusts", _num(ge=0, le=10, unit="m/s"), wind.gusts),
-            gust_length=w.read("gust_length", _num(gt=0, unit="m"), wind.gust_length),
-            gust_field=w.read("gust_field", _choice(GUST_FIELDS), wind.gust_field),
+            speed=w.read("speed", wind.speed),
+            direction=math.radians(w.read("from", math.degrees(wind.direction))),
+            gusts=w.read("gusts", wind.gusts),
+            gust_length=w.read("gust_length", wind.gust_length),
+            gust_field=w.read("gust_field", wind.gust_field),
         )
-    n = m.sub("noise", _NOISE_KEYS)
+    n = m.sub("noise")
     if n is not None:
         noise = Noise(
-            position=n.read("position", _num(ge=0, le=10, unit="m"), noise.position),
-            velocity=n.read("velocity", _num(ge=0, le=10, unit="m/s"), noise.velocity),
-            correlation=n.read("correlation", _num(ge=0, unit="s"), noise.correlation),
+            position=n.read("position", noise.position),
+            velocity=n.read("velocity", noise.velocity),
+            correlation=n.read("correlation", noise.correlation),
         )
     return Environment(
         wind=wind,
         noise=noise,
-        latency=m.read("latency", _num(ge=0, le=5, unit="s"), d.latency),
-        loss=m.read("loss", _num(ge=0, lt=1, unit="(0..1, a fraction)"), d.loss),
-        seed=m.read("seed", _int(0, 2**32 - 1), d.seed),
+        latency=m.read("latency", d.latency),
+        loss=m.read("loss", d.loss),
+        seed=m.read("seed", d.seed),
     )
 
 
 def _gcs(top: _Map) -> Gcs:
     d = Gcs()
-    m = top.sub("gcs", _GCS_KEYS)
+    m = top.sub("gcs")
     if m is None:
         return d
     links = d.links
-    items = m.items("links", "connection strings, e.g. [udpin:0.0.0.0:14550]")
+    items = m.items("links")
     if items is not None:
         if not items:
             m.errs.add(
@@ -1069,8 +1237,8 @@ def _gcs(top: _Map) -> Gcs:
                 m.errs.add(key, f"duplicate link {link!r} (also gcs.links[{parsed.index(link)}])")
             parsed.append(link)
         links = tuple(parsed)
-    telemetry_rate = m.read("telemetry_rate", _num(gt=0, le=100, unit="Hz"), d.telemetry_rate)
-    stale_timeout = m.read("stale_timeout", _num(gt=0, unit="s"), d.stale_timeout)
+    telemetry_rate = m.read("telemetry_rate", d.telemetry_rate)
+    stale_timeout = m.read("stale_timeout", d.stale_timeout)
     if (
         not m.errs.failed("gcs.telemetry_rate")
         and not m.errs.failed("gcs.stale_timeout")
@@ -1084,12 +1252,12 @@ def _gcs(top: _Map) -> Gcs:
         )
     return Gcs(
         links=links,
-        sysid=m.read("sysid", _int(1, 255), d.sysid),
-        rate=m.read("rate", _num(gt=0, le=100, unit="Hz"), d.rate),
+        sysid=m.read("sysid", d.sysid),
+        rate=m.read("rate", d.rate),
         telemetry_rate=telemetry_rate,
         stale_timeout=stale_timeout,
-        leader_coast=m.read("leader_coast", _num(ge=0, unit="s"), d.leader_coast),
-        connect_timeout=m.read("connect_timeout", _num(ge=0, unit="s"), d.connect_timeout),
-        prepare_timeout=m.read("prepare_timeout", _num(ge=0, unit="s"), d.prepare_timeout),
-        setpoint_loss=m.read("setpoint_loss", _choice(LOSS_ACTIONS), d.setpoint_loss),
+        leader_coast=m.read("leader_coast", d.leader_coast),
+        connect_timeout=m.read("connect_timeout", d.connect_timeout),
+        prepare_timeout=m.read("prepare_timeout", d.prepare_timeout),
+        setpoint_loss=m.read("setpoint_loss", d.setpoint_loss),
     )
