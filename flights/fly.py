@@ -187,8 +187,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quiet", action="store_true", help="no live status block")
     p.add_argument("--signing-key", metavar="FILE",
                    help="sign the flight (MAVLink 2): vehicles and GCS share this key")  # fmt: skip
+    p.add_argument("--forward", action="append", metavar="URL", default=[],
+                   help="the GCS relays every vehicle's traffic there (repeatable; read-only "
+                   "unless --forward-commands), e.g. udpout:127.0.0.1:14550 for "
+                   "QGroundControl; with --network private it stays inside the private "
+                   "network: use --network host")  # fmt: skip
+    p.add_argument(
+        "--forward-commands",
+        action="store_true",
+        help="let the forwarded programs' commands through to the vehicles",
+    )
     args = p.parse_args(argv)
-    extra = []
+    extra = [arg for url in args.forward for arg in ("--forward", url)]
+    if args.forward_commands:
+        extra.append("--forward-commands")
     for flag in ("tlog", "summary", "duration"):
         if getattr(args, flag) is not None:
             extra += [f"--{flag}", str(Path(getattr(args, flag)).absolute())

@@ -5,6 +5,7 @@ Examples::
     python -m gcs mission/paper_table3.yaml
     python -m gcs mission/paper_table3.yaml --listen udpin:0.0.0.0:14550   # real SITL instances
     python -m gcs mission/paper_table3.yaml --speedup 5 --tlog runs/flight.tlog
+    python -m gcs mission/paper_table3.yaml --forward udpout:127.0.0.1:14550  # QGroundControl
 """
 
 from __future__ import annotations
@@ -50,6 +51,21 @@ def parser() -> argparse.ArgumentParser:
             "udpout:HOST:PORT, tcp:HOST:PORT (ArduPilot SITL 5760), tcpin:HOST:PORT, DEVICE:BAUD"
         ),
     )
+    p.add_argument(
+        "--forward",
+        action="append",
+        metavar="URL",
+        help="relay every vehicle's traffic to other ground software (repeatable), as "
+        "MAVProxy's --out: udpout:HOST:PORT (QGroundControl listens on UDP 14550), "
+        "tcpin:HOST:PORT or udpin:HOST:PORT for programs that connect; read-only: of what "
+        "they send, only requests that read reach a vehicle (the rest dropped and counted)",
+    )
+    p.add_argument(
+        "--forward-commands",
+        action="store_true",
+        help="let the forwarded programs' commands through to the vehicles too (they then "
+        "share the vehicles with the formation)",
+    )
     p.add_argument("--tlog", metavar="PATH", help="record everything received and sent to a .tlog")
     p.add_argument(
         "--csv", metavar="PATH", help="write telemetry.csv: a row per vehicle per control cycle"
@@ -89,12 +105,16 @@ def main(argv: list[str] | None = None) -> int:
     except MissionError as err:
         print(f"gcs: {err}", file=sys.stderr)
         return 2
-    for url in args.listen or ():
-        try:
-            parse_connection(url)
-        except ConnectionStringError as err:
-            print(f"gcs: --listen: {err}", file=sys.stderr)
-            return 2
+    for option, urls in (("--listen", args.listen), ("--forward", args.forward)):
+        for url in urls or ():
+            try:
+                parse_connection(url)
+            except ConnectionStringError as err:
+                print(f"gcs: {option}: {err}", file=sys.stderr)
+                return 2
+    if args.forward_commands and not args.forward:
+        print("gcs: --forward-commands needs at least one --forward URL", file=sys.stderr)
+        return 2
     if args.duration is not None:
         if not args.duration > 0:
             print("gcs: --duration must be positive", file=sys.stderr)
@@ -147,6 +167,8 @@ async def _run(mission, args, key: bytes | None) -> dict:
         progress=args.progress,
         commands=commands,
         signing_key=key,
+        forward=args.forward or (),
+        forward_commands=args.forward_commands,
     )
 
 

@@ -101,6 +101,11 @@ class Link:
         """Send one frame to vehicle ``sysid``; False if it could not be routed."""
         raise NotImplementedError
 
+    def broadcast(self, frame: bytes) -> int:
+        """Send one frame to every peer of the link (a forward to other ground software);
+        returns how many it went to."""
+        raise NotImplementedError
+
     def close(self) -> None:
         raise NotImplementedError
 
@@ -223,6 +228,16 @@ class UdpInLink(_DatagramLink):
         self._count_sent(frame)
         return True
 
+    def broadcast(self, frame: bytes) -> int:
+        """To every address a sysid is pinned to (each peer that has spoken), once."""
+        if self.transport is None:
+            return 0
+        peers = set(self._pins.values())
+        for addr in peers:
+            self.transport.sendto(frame, addr)
+            self._count_sent(frame)
+        return len(peers)
+
 
 class UdpOutLink(_DatagramLink):
     """Sends everything to HOST:PORT and listens for the answers on its own socket.
@@ -263,6 +278,9 @@ class UdpOutLink(_DatagramLink):
         self._count_sent(frame)
         return True
 
+    def broadcast(self, frame: bytes) -> int:
+        return int(self.send(0, frame))
+
 
 class TcpLink(Link):
     """``tcp:HOST:PORT`` connects out and keeps reconnecting; ``tcpin`` accepts connections.
@@ -288,6 +306,8 @@ class TcpLink(Link):
     async def open(self) -> None:
         if self.connection.kind == "tcpin":
             self._server = await asyncio.start_server(self._client, *self.connection.address)
+            if self.connection.port == 0:  # any free port: the name says which one it got
+                self.connection = replace(self.connection, port=self.local_address[1])
         else:
             self._spawn(self._connect_forever())
 
@@ -362,6 +382,13 @@ class TcpLink(Link):
         if writer is None or writer.is_closing():
             self.stats.unroutable += 1
             return False
+        return self._write(writer, frame)
+
+    def broadcast(self, frame: bytes) -> int:
+        """To every open connection (a peer that stopped reading is skipped, counted)."""
+        return sum(self._write(w, frame) for w in list(self._all) if not w.is_closing())
+
+    def _write(self, writer: asyncio.StreamWriter, frame: bytes) -> bool:
         if writer.transport.get_write_buffer_size() + len(frame) > MAX_TX_BUFFER:
             self.stats.tx_dropped += 1
             return False
@@ -500,6 +527,9 @@ class SerialLink(Link):
                 return False
         self._count_sent(frame)
         return True
+
+    def broadcast(self, frame: bytes) -> int:
+        return int(self.send(0, frame))
 
     def close(self) -> None:
         self._closed = True

@@ -21,6 +21,7 @@ from typing import TextIO
 
 from gcs.clock import WallClock
 from gcs.console import Console
+from gcs.forward import Forwarder
 from gcs.link import Link, make_link
 from gcs.manager import Manager, Outgoing, Phase
 from gcs.recorder import CycleCsv, Recorder
@@ -103,6 +104,8 @@ async def run_live(
     progress: bool = False,
     commands: asyncio.Queue[str] | None = None,
     signing_key: bytes | None = None,
+    forward: Sequence[str] = (),
+    forward_commands: bool = False,
 ) -> dict:
     """Fly ``mission`` over real links until it is done or ``stop`` is set; returns the summary.
 
@@ -112,7 +115,9 @@ async def run_live(
     segment, worst slot error). Lines put in ``commands`` are operator commands
     (gcs/console.py), run between ticks. With ``signing_key`` everything sent is
     signed and only correctly signed new frames are heard (mission.wire.Signing); the
-    summary's ``signing`` counts what was refused.
+    summary's ``signing`` counts what was refused. ``forward`` links relay the vehicles'
+    traffic to other ground software, read-only unless ``forward_commands``
+    (gcs/forward.py); the summary's ``forward`` counts what went each way.
     """
     stop = stop or asyncio.Event()
     clock = WallClock(speedup)
@@ -128,9 +133,19 @@ async def run_live(
             if link is not None:
                 link.send(sysid, frame)
 
+    def to_vehicle(sysid: int, frame: bytes) -> bool:
+        link = routes.get(sysid)
+        return link is not None and link.send(sysid, frame)
+
+    forwarder = Forwarder(
+        forward, core.manager.fleet.vehicles, to_vehicle, commands=forward_commands,
+        record=None if recorder is None else lambda frame: recorder.write(frame, clock.now()),
+    )  # fmt: skip
+
     def on_message(link: Link, msg: Message, frame: bytes) -> None:
         routes.setdefault(msg.get_srcSystem(), link)
         send(core.receive(msg, frame, clock.now()))
+        forwarder.relay(msg, frame)
 
     names = list(links) if links else [*mission.gcs.links, *_vehicle_links(mission)]
     try:
@@ -139,6 +154,7 @@ async def run_live(
             await link.open()
             opened.append(link)
             log.info("listening on %s", link.name)
+        await forwarder.open()
         period = 1.0 / (mission.gcs.rate * TICKS_PER_SETPOINT)
         next_status = 0.0
         loop = asyncio.get_running_loop()
@@ -164,6 +180,7 @@ async def run_live(
     finally:
         for link in opened:
             link.close()
+        forwarder.close()
         core.close()
     summary = core.manager.summary()
     summary["links"] = {link.name: link.stats.as_dict() for link in opened}
@@ -172,6 +189,8 @@ async def run_live(
             key: sum(getattr(link.stats.rx, key) for link in opened)
             for key in ("packets", "unsigned", "bad_signature", "replayed", "stale_timestamp")
         }
+    if forward:
+        summary["forward"] = forwarder.summary()
     if status is not None:
         print(format_summary(summary), file=status, flush=True)
     return summary
@@ -202,6 +221,11 @@ def format_summary(summary: dict) -> str:
             f"link {name}: {c['packets']} packets in, {c['sent']} out, dropped {c['dropped']} "
             f"(bad crc {c['bad_crc']}, unknown id {c['unknown_id']}, truncated {c['truncated']}, "
             f"rejected {c['rejected']}), garbage bytes {c['garbage_bytes']}"
+        )
+    for name, c in summary.get("forward", {}).items():
+        lines.append(
+            f"forward {name}: {c['out']} frames out; heard {c['heard']}, relayed "
+            f"{c['relayed']} to vehicles, dropped {c['dropped']} (read-only)"
         )
     if summary.get("lost"):
         lines.append(f"lost during the formation: {', '.join(summary['lost'])}")

@@ -196,6 +196,43 @@ def test_udpin_answers_each_sysid_at_its_own_address_never_broadcast() -> None:
     run(body)
 
 
+def test_a_broadcast_reaches_every_peer_once_on_udpin_and_tcpin() -> None:
+    """What a forward to other ground software does (gcs/forward.py): one frame to every
+    address that has spoken on a udpin link (two sysids behind one address get it once),
+    and to every connection of a tcpin link."""
+
+    async def body() -> None:
+        inbox = Inbox()
+        link = await open_udpin(inbox)
+        peers = [await open_peer() for _ in range(2)]
+        peers[0].send(heartbeat(7), link.local_address)
+        peers[0].send(heartbeat(8), link.local_address)
+        peers[1].send(heartbeat(9), link.local_address)
+        await until(lambda: sorted(inbox.sources()) == [7, 8, 9], "three heartbeats")
+        assert link.broadcast(command_to(1, 42.0)) == 2
+        await until(lambda: all(p.received for p in peers), "the broadcast")
+        await asyncio.sleep(0.05)
+        assert [tags(p.received) for p in peers] == [[(1, 42.0)], [(1, 42.0)]]
+        link.close()
+        for p in peers:
+            p.close()
+
+        tcp = make_link(f"tcpin:{LOOPBACK}:0", inbox)
+        await tcp.open()
+        assert tcp.name == f"tcpin:{LOOPBACK}:{tcp.local_address[1]}"  # the port it got
+        clients = [await asyncio.open_connection(*tcp.local_address) for _ in range(2)]
+        await until(lambda: tcp.connections == 2, "two connections")
+        assert tcp.broadcast(command_to(1, 43.0)) == 2
+        for reader, _ in clients:
+            data = await reader.readexactly(len(command_to(1, 0.0)))
+            assert tags([data]) == [(1, 43.0)]
+        tcp.close()
+        for _, writer in clients:
+            writer.close()
+
+    run(body)
+
+
 def test_udpin_two_vehicles_behind_one_address_both_work() -> None:
     async def body() -> None:
         inbox = Inbox()
