@@ -7,6 +7,10 @@ Commands (each is logged, with the answer):
 * ``claims`` — which pinned sysids are claimed from another address, and where;
 * ``reboot SYSID`` — restart a disarmed vehicle's autopilot (MAV_CMD_PREFLIGHT_
   REBOOT_SHUTDOWN, sent once; its answer is logged);
+* ``hold [SYSID]``, ``land [SYSID]``, ``resume``, ``abort`` — the operator's
+  controls, as the web view's buttons (gcs/manager.py ``operate``): hold the
+  whole formation or one follower, land one vehicle or all, fly on after a hold,
+  end the flight with every vehicle in its hold mode;
 * ``stop`` — end the flight as Ctrl-C does: every vehicle left holding;
 * ``help``.
 
@@ -21,10 +25,14 @@ import logging
 from collections.abc import Callable, Sequence
 
 from gcs.link import Link, UdpInLink
+from gcs.manager import OPERATOR_ACTIONS, OperatorError
 
 log = logging.getLogger("gcs.console")
 
-HELP = "commands: move SYSID | claims | reboot SYSID | stop | help"
+HELP = (
+    "commands: hold [SYSID] | land [SYSID] | resume | abort | move SYSID | claims | "
+    "reboot SYSID | stop | help"
+)
 
 
 class Console:
@@ -35,12 +43,15 @@ class Console:
         links: Sequence[Link],
         stop: asyncio.Event,
         reboot: Callable[[int], str] | None = None,
+        operate: Callable[[str, int | None], str] | None = None,
     ) -> None:
-        """``reboot(sysid)`` asks the manager to restart a vehicle (None: no ``reboot``
-        command)."""
+        """``reboot(sysid)`` asks the manager to restart a vehicle, ``operate(action,
+        sysid)`` takes an operator control (raising OperatorError); None: no such
+        commands."""
         self.links = links
         self.stop = stop
         self.reboot = reboot
+        self.operate = operate
 
     def handle(self, line: str) -> str:
         """Run one command line; returns the answer (also logged)."""
@@ -74,6 +85,13 @@ class Console:
                     host, port = link.move(sysid)
                     return f"sysid {sysid} moved to {host}:{port} on {link.name}"
             return f"move: nobody else claims sysid {sysid}"
+        if command in OPERATOR_ACTIONS and self.operate is not None and len(args) <= 1:
+            if args and not args[0].isdigit():
+                return f"{command}: {args[0]!r} is not a sysid (1-255)"
+            try:
+                return self.operate(command, int(args[0]) if args else None)
+            except OperatorError as err:
+                return str(err)
         if command == "reboot" and self.reboot is not None and len(args) == 1:
             if not args[0].isdigit():
                 return f"reboot: {args[0]!r} is not a sysid (1-255)"

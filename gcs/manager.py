@@ -46,6 +46,14 @@ reboot); a cycle that fails holds the followers; a setpoint is re-sent
 between slow leader samples for at most ``gcs.stale_timeout``, never later; a
 stale follower is reported and its integrator reset when it rejoins;
 ``shutdown`` sends zero velocity and each autopilot's hold mode.
+
+Operator controls (``operate``; the web view and the console): ``hold`` pauses
+the formation the failsafes' way (zero velocity to every vehicle the GCS flies;
+the script's clock stops) until ``resume``, which restarts the law and flies the
+script on from where the leader stopped; ``hold SYSID`` takes one follower out
+of the formation (zero velocity) until ``resume``; ``land SYSID`` lands one
+vehicle (its autopilot's land mode; no longer counted as lost); ``land`` and
+``abort`` end the flight as its end phase does, in the land or the hold mode.
 """
 
 from __future__ import annotations
@@ -94,6 +102,12 @@ PARAM_RETRY = 1.0
 PARAM_TRIES = 3
 #: Samples are brought forward to the cycle time by at most this much, s.
 MAX_EXTRAPOLATION = 0.5
+#: What the operator can ask (``Manager.operate``).
+OPERATOR_ACTIONS = ("hold", "land", "resume", "abort")
+
+
+class OperatorError(ValueError):
+    """An operator control that cannot be taken now (the message says why)."""
 
 
 class Phase(Enum):
@@ -320,6 +334,11 @@ class Manager:
         self._rejoining: set[int] = set()
         self.rejoined: set[str] = set()
         self._operator_out: list[Outgoing] = []  # one-shot commands the operator asked for
+        #: The operator's holds: of the whole formation (since when), of single followers,
+        #: and the vehicles the operator landed (sysids).
+        self.paused_since: float | None = None
+        self.held: set[int] = set()
+        self.operator_landed: set[int] = set()
         #: The last control cycle, for the record, and how many there have been.
         self.cycle: Cycle | None = None
         self.cycles = 0
@@ -405,6 +424,7 @@ class Manager:
             and state is leader
             and leader.position_updates > before
             and self._leader_in_hand(now)
+            and self.paused_since is None
         ):
             return self._cycle(now)
         return []
@@ -441,7 +461,7 @@ class Manager:
         ms = self._ms(now)
         out: list[Outgoing] = []
         for f in self.followers:
-            if f.sysid in self._rejoining:
+            if f.sysid in self._rejoining or f.sysid in self.operator_landed:
                 continue
             msg = ap.velocity_setpoint(f.sysid, ms, np.zeros(3))
             self._follower_out[f.sysid] = msg
@@ -476,7 +496,10 @@ class Manager:
             if f.common_pos is not None:
                 pos[i] = _now_position(f, now)
                 vel[i] = f.local_vel
-            fresh[i] = ok and task.step == Step.READY and f.armed and self._in_guided(f)
+            fresh[i] = (
+                ok and task.step == Step.READY and f.armed and self._in_guided(f)
+                and f.sysid not in self.held and f.sysid not in self.operator_landed
+            )  # fmt: skip
         if coast is None:
             coast = formation.Leader(
                 leader.boot_time,
@@ -502,8 +525,8 @@ class Manager:
         out: list[Outgoing] = []
         ms = self._ms(now)
         for i, f in enumerate(self.followers):
-            if f.sysid in self._rejoining:
-                continue  # being brought up again: its own sequence talks to it
+            if f.sysid in self._rejoining or f.sysid in self.operator_landed:
+                continue  # being brought up again (its own sequence talks to it), or landing
             if cmd.valid[i]:
                 acc = accel[i] if self.params.accel_feedforward else None
                 yaw = None if math.isnan(cmd.yaw[i]) else float(cmd.yaw[i])
@@ -921,7 +944,7 @@ class Manager:
 
     def _formation(self, now: float, setpoint_due: bool) -> list[Outgoing]:
         t_rel = self._t_rel(now)
-        if t_rel >= self.mission.flight_duration:
+        if t_rel >= self.mission.flight_duration and self.paused_since is None:
             self.end_reason = "flight complete"
             self._set_phase(Phase.END, now, f"{self.mission.end_action} ({self.end_reason})")
             return self._end(now, True)
@@ -931,7 +954,15 @@ class Manager:
         if not setpoint_due:
             return out
         ms = self._ms(now)
-        if self.profile is not None and self._leader_start is not None:
+        if self.paused_since is not None:  # the operator's hold: nobody moves
+            if not self.external_leader and leader.sysid not in self.operator_landed:
+                out.append((leader.sysid, ap.velocity_setpoint(leader.sysid, ms, np.zeros(3))))
+            return out + self._hold_followers(now)
+        if (
+            self.profile is not None
+            and self._leader_start is not None
+            and leader.sysid not in self.operator_landed
+        ):
             # the scripted leader flies the profile's path from where the formation started
             c = self.profile.at(t_rel)
             pos = self._leader_start.copy()
@@ -1026,7 +1057,7 @@ class Manager:
     def _watch_for_losses(self, now: float) -> None:
         """Name a vehicle lost once it has been out of the GCS's hands for LOST_AFTER s."""
         for s in self.fleet.vehicles.values():
-            why = self._out_of_hand(s, now)
+            why = None if s.sysid in self.operator_landed else self._out_of_hand(s, now)
             if why == "disarmed" and self.external_leader and s.vehicle.is_leader:
                 why = None  # a leader flown by someone else is only watched
             if why is None:
@@ -1045,6 +1076,75 @@ class Manager:
         target = task.ground_z - s.vehicle.takeoff_altitude
         v = self.params.vertical_kp * (target - float(s.local_pos[2]))
         return float(np.clip(v, -self.params.max_climb, self.params.max_climb))
+
+    # ---- the operator's controls ------------------------------------------------------------
+    def operate(self, action: str, sysid: int | None, now: float) -> str:
+        """The operator's ``action`` (OPERATOR_ACTIONS) on every vehicle or on ``sysid``;
+        returns what was done. Raises OperatorError when it cannot be taken now."""
+        if action not in OPERATOR_ACTIONS:
+            raise OperatorError(f"unknown action {action!r}; one of {', '.join(OPERATOR_ACTIONS)}")
+        if self.phase in (Phase.DONE, Phase.FAILED):
+            raise OperatorError(f"{action}: the flight is over ({self.phase.value})")
+        s = None
+        if sysid is not None:
+            s = self.fleet.vehicles.get(sysid)
+            if s is None:
+                raise OperatorError(f"{action}: sysid {sysid} is not a mission vehicle")
+            if action in ("resume", "abort"):
+                raise OperatorError(f"{action} is for the whole fleet, not one vehicle")
+        if action == "abort" or (action == "land" and s is None):
+            if self.phase == Phase.END:
+                raise OperatorError(f"{action}: the flight is already ending ({self.end_action})")
+            self.end_action = "hold" if action == "abort" else "land"
+            self.end_reason = "operator: " + ("abort to hold" if action == "abort" else "land all")
+            self._set_phase(Phase.END, now, f"{self.end_action} ({self.end_reason})")
+            return f"every vehicle to its {self.end_action} mode; the flight ends"
+        if action == "land":
+            assert s is not None
+            d = self._dialect(s)
+            self.operator_landed.add(s.sysid)
+            self.held.discard(s.sysid)
+            self.commands.submit(
+                s.sysid, d.set_mode(s.sysid, d.land), "mode " + d.mode_name(d.land)
+            )
+            return f"{s.name} ({s.sysid}) lands and leaves the formation"
+        if self.phase != Phase.FORMATION:
+            raise OperatorError(f"{action}: the formation is not flying ({self.phase.value})")
+        if action == "hold" and (s is None or s.vehicle.is_leader):
+            if self.paused_since is not None:
+                return "already holding"
+            self.paused_since = now
+            return "every vehicle holds (zero velocity); resume flies the formation on"
+        if action == "hold":
+            assert s is not None
+            self.held.add(s.sysid)
+            return f"{s.name} ({s.sysid}) holds, out of the formation until resume"
+        return self._resume(now)
+
+    def _resume(self, now: float) -> str:
+        """The formation flown on after the operator's holds: the held followers back
+        in it, and after a hold of all, the script's clock on from where it stopped and
+        its path from where the leader is; the law restarts."""
+        done = []
+        if self.held:
+            done.append(", ".join(self.fleet.vehicles[k].name for k in sorted(self.held)))
+            self.held.clear()
+        if self.paused_since is not None:
+            held_for = now - self.paused_since
+            assert self.formation_start is not None
+            self.formation_start += held_for
+            leader = self.fleet.leader
+            if self.profile is not None and self._leader_start is not None:
+                z = self._leader_start[2]
+                self._leader_start = leader.local_pos.copy()
+                self._leader_start[:2] -= self.profile.path(self._t_rel(now))
+                self._leader_start[2] = z
+            self.paused_since = None
+            self.law_state = formation.LawState()
+            done.append(f"the formation, after {held_for:.1f} s")
+        if not done:
+            return "nothing to resume"
+        return "resumed: " + "; ".join(done)
 
     # ---- ending -------------------------------------------------------------------------
     def shutdown(self, now: float) -> list[Outgoing]:
@@ -1067,7 +1167,7 @@ class Manager:
         settled = True
         for s in flying:
             d = self._dialect(s)
-            mode = d.land if action == "land" else d.hold
+            mode = d.land if action == "land" or s.sysid in self.operator_landed else d.hold
             if s.custom_mode != mode:
                 settled = False
                 if setpoint_due:  # zero velocity until the hold mode takes over
@@ -1075,7 +1175,7 @@ class Manager:
                 if ask:
                     label = "mode " + d.mode_name(mode)
                     self.commands.submit(s.sysid, d.set_mode(s.sysid, mode), label)
-            elif action == "land":
+            elif mode == d.land:
                 settled = False  # landed once disarmed
         if settled or now - self.phase_since > END_TIMEOUT:
             if not settled:

@@ -23,7 +23,7 @@ from gcs.clock import WallClock
 from gcs.console import Console
 from gcs.forward import Forwarder
 from gcs.link import Link, make_link
-from gcs.manager import Manager, Outgoing, Phase
+from gcs.manager import Manager, OperatorError, Outgoing, Phase
 from gcs.recorder import CycleCsv, Recorder
 from mission.model import Mission
 from mission.wire import FrameEncoder, Message, Signing, mavlink
@@ -72,6 +72,31 @@ class GroundStation:
 
     def tick(self, now: float) -> list[tuple[int, bytes]]:
         return self._encode(self.manager.tick(now), now)
+
+    def operate(self, action: str, sysid: int | None, now: float, source: str) -> str:
+        """The operator's control (Manager.operate) from ``source`` (``web``, ``console``):
+        logged, and recorded in the tlog as a STATUSTEXT from the GCS, taken or refused.
+        Returns the answer; raises OperatorError when it cannot be taken."""
+        what = f"{action} {sysid}" if sysid is not None else action
+        if sysid is None and action in ("hold", "land"):
+            what += " all"
+        try:
+            answer = self.manager.operate(action, sysid, now)
+        except OperatorError as err:
+            log.warning("operator (%s): %s refused: %s", source, what, err)
+            self._note(f"operator: {what} refused", now)
+            raise
+        log.warning("operator (%s): %s -> %s", source, what, answer)
+        self._note(f"operator: {what}", now)
+        return answer
+
+    def _note(self, text: str, now: float) -> None:
+        """A STATUSTEXT from the GCS in the tlog (not sent: it is the record's)."""
+        if self.recorder is not None:
+            msg = mavlink.MAVLink_statustext_message(
+                mavlink.MAV_SEVERITY_NOTICE, text[:50].encode()
+            )
+            self.recorder.write(self.encoder.encode(msg), now)
 
     def shutdown(self, now: float) -> list[tuple[int, bytes]]:
         return self._encode(self.manager.shutdown(now), now)
@@ -158,7 +183,10 @@ async def run_live(
         period = 1.0 / (mission.gcs.rate * TICKS_PER_SETPOINT)
         next_status = 0.0
         loop = asyncio.get_running_loop()
-        console = Console(opened, stop, core.manager.request_reboot)
+        console = Console(
+            opened, stop, core.manager.request_reboot,
+            lambda action, sysid: core.operate(action, sysid, clock.now(), "console"),
+        )  # fmt: skip
         while not core.done and not stop.is_set():
             while commands is not None and not commands.empty():
                 console.handle(commands.get_nowait())

@@ -112,3 +112,23 @@ def test_the_operator_reboots_only_a_disarmed_mission_vehicle() -> None:
     assert console.handle("reboot 1") == "reboot: leader (1) is armed; disarm it first"
     assert console.handle("reboot 9") == "reboot: sysid 9 is not a mission vehicle"
     assert console.handle("reboot x") == "reboot: 'x' is not a sysid (1-255)"
+
+
+def test_the_operator_controls_are_typed_as_the_web_view_clicks_them() -> None:
+    """``hold``, ``land SYSID``, ``resume``, ``abort`` go to Manager.operate; a control
+    that cannot be taken now is answered with why, never raised."""
+    import asyncio
+
+    from gcs.console import Console
+    from gcs.manager import Manager
+    from mission.loader import load_mission
+
+    manager = Manager(load_mission(PAIR))
+    console = Console([], asyncio.Event(), operate=lambda a, s: manager.operate(a, s, 0.0))
+    assert console.handle("hold") == "hold: the formation is not flying (connect)"
+    assert console.handle("land 2") == "follower (2) lands and leaves the formation"
+    (sent,) = [m for _, m in manager.tick(0.0) if m.get_type() == "COMMAND_LONG"]
+    assert sent.command == mavlink.MAV_CMD_DO_SET_MODE and sent.param2 == 9  # LAND
+    assert console.handle("resume 2") == "resume is for the whole fleet, not one vehicle"
+    assert console.handle("land x") == "land: 'x' is not a sysid (1-255)"
+    assert console.handle("abort") == "every vehicle to its hold mode; the flight ends"
