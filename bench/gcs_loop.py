@@ -268,8 +268,9 @@ class Bench:
             cycles.append((now, frames, leader_frame, law_in))
         return cycles
 
-    def fly(self, cycles, profiler: cProfile.Profile | None = None) -> dict:
-        """Feed the scripted flight; returns per-cycle times (s) and CPU s."""
+    def fly(self, cycles, profiler: cProfile.Profile | None = None, each=None) -> dict:
+        """Feed the scripted flight; returns per-cycle times (s) and CPU s. ``each(k, now)``
+        is called after cycle k's ticks (bench/web_cost.py runs the web view there)."""
         decoder = self.decoder
         station = self.station
         period = 1.0 / (RATE * TICKS_PER_SETPOINT)
@@ -298,6 +299,8 @@ class Bench:
             valid += int(cmd.valid.sum()) if cmd is not None else 0
             for j in range(1, TICKS_PER_SETPOINT + 1):
                 station.tick(now + j * period)
+            if each is not None:
+                each(k, now)
         cpu = time.process_time() - cpu0
         return {
             "cycle": cycle_times,

@@ -20,8 +20,9 @@ import sys
 import time
 from pathlib import Path
 
-from flights.fly import fly, vehicle_args, wind_of
+from flights.fly import fly, vehicle_args, web_args, wind_of
 from flights.run import ROOT, complete_run_folder, print_table
+from gcs.web import DEFAULT_ADDRESS
 from mission.loader import load_mission
 
 PAPER = ROOT / "mission" / "paper_table3.yaml"
@@ -49,6 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     vehicle_args(p)
     p.add_argument("--duration", type=float, help="formation phase length, flight seconds")
     p.add_argument("--runs", default=str(ROOT / "runs"), help="where run folders go")
+    p.add_argument("--web", default=DEFAULT_ADDRESS, metavar="HOST:PORT|off",
+                   help="the GCS's live web view (another port if that one is taken; the URL "
+                   "is printed)")  # fmt: skip
     args = p.parse_args(argv)
     mission = load_mission(args.mission)
     run = new_run_folder(Path(args.runs).absolute())
@@ -57,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
                 "--summary", str(run / "summary.json"), "--progress"]  # fmt: skip
     if args.duration is not None:
         gcs_args += ["--duration", str(args.duration)]
+    gcs_args += web_args(args.web)
     status = fly(os.path.abspath(args.mission), vehicles=args.vehicles, speedup=args.speedup,
                  flavour=args.flavour, wind=wind_of(args, mission), gcs_args=gcs_args,
                  logs=run)  # fmt: skip

@@ -35,12 +35,19 @@ from pathlib import Path
 from flights import netns
 from flights.fleets import KINDS, ROOT, StackNotFound, die_with_parent, make_fleet
 from gcs.signing import install as install_key
+from gcs.web import DEFAULT_ADDRESS
 from mission import wire
 from mission.loader import MissionError, load_mission
 from mission.model import Mission, Wind
 
 #: Seconds to wait for the GCS to exit after SIGINT before it is killed.
 STOP_GRACE = 10.0
+
+
+def web_args(address: str) -> list[str]:
+    """The GCS's arguments for a web view at ``address`` (``off``: none), falling back to
+    another port when that one is taken."""
+    return [] if address == "off" else ["--web", address, "--web-any-port"]
 
 
 def start_gcs(args: list[str], log: Path | None = None) -> subprocess.Popen:
@@ -192,6 +199,9 @@ def main(argv: list[str] | None = None) -> int:
                    "unless --forward-commands), e.g. udpout:127.0.0.1:14550 for "
                    "QGroundControl; with --network private it stays inside the private "
                    "network: use --network host")  # fmt: skip
+    p.add_argument("--web", default=DEFAULT_ADDRESS, metavar="HOST:PORT|off",
+                   help="the GCS's live web view (another port if that one is taken; the "
+                   "URL is printed); with --network private, inside the namespace")  # fmt: skip
     p.add_argument(
         "--forward-commands",
         action="store_true",
@@ -201,6 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     extra = [arg for url in args.forward for arg in ("--forward", url)]
     if args.forward_commands:
         extra.append("--forward-commands")
+    extra += web_args(args.web)
     for flag in ("tlog", "summary", "duration"):
         if getattr(args, flag) is not None:
             extra += [f"--{flag}", str(Path(getattr(args, flag)).absolute())

@@ -21,6 +21,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from gcs.station import run_live
+from gcs.web import DEFAULT_ADDRESS, WebAddressError, parse_address
 from mission.connection import ConnectionStringError, parse_connection
 from mission.loader import MissionError, load_mission
 from mission.wire import SigningKeyError, signing_key
@@ -65,6 +66,28 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="let the forwarded programs' commands through to the vehicles too (they then "
         "share the vehicles with the formation)",
+    )
+    p.add_argument(
+        "--web",
+        metavar="HOST:PORT",
+        help="serve the operator's live view there (a map, every vehicle's state, hold / "
+        f"land / resume / abort), e.g. {DEFAULT_ADDRESS}; bound elsewhere than the loopback "
+        "address it needs a token",
+    )
+    p.add_argument(
+        "--web-any-port",
+        action="store_true",
+        help="if the --web port is taken, serve on another one (the URL is logged)",
+    )
+    p.add_argument(
+        "--web-token", metavar="TOKEN", help="the token the view asks for (default: made up "
+        "when bound elsewhere than the loopback address; in the URL logged)",
+    )  # fmt: skip
+    p.add_argument(
+        "--web-tiles",
+        metavar="DIR",
+        help="map background: a folder of Z/X/Y.png web-map tiles of your own, drawn at the "
+        "mission's reference (nothing is fetched from the internet)",
     )
     p.add_argument("--tlog", metavar="PATH", help="record everything received and sent to a .tlog")
     p.add_argument(
@@ -112,6 +135,16 @@ def main(argv: list[str] | None = None) -> int:
             except ConnectionStringError as err:
                 print(f"gcs: {option}: {err}", file=sys.stderr)
                 return 2
+    web = None
+    if args.web is not None:
+        try:
+            web = parse_address(args.web)
+        except WebAddressError as err:
+            print(f"gcs: {err}", file=sys.stderr)
+            return 2
+    if args.web_tiles is not None and not Path(args.web_tiles).is_dir():
+        print(f"gcs: --web-tiles {args.web_tiles}: not a folder", file=sys.stderr)
+        return 2
     if args.forward_commands and not args.forward:
         print("gcs: --forward-commands needs at least one --forward URL", file=sys.stderr)
         return 2
@@ -128,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     except SigningKeyError as err:
         print(f"gcs: --signing-key: {err}", file=sys.stderr)
         return 2
-    summary = asyncio.run(_run(mission, args, key))
+    summary = asyncio.run(_run(mission, args, key, web))
     if args.summary:
         Path(args.summary).parent.mkdir(parents=True, exist_ok=True)
         Path(args.summary).write_text(json.dumps(summary, indent=2))
@@ -149,7 +182,7 @@ def exit_status(summary: dict) -> tuple[int, str]:
     return 0, "ok"
 
 
-async def _run(mission, args, key: bytes | None) -> dict:
+async def _run(mission, args, key: bytes | None, web: tuple[str, int] | None) -> dict:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -169,6 +202,10 @@ async def _run(mission, args, key: bytes | None) -> dict:
         signing_key=key,
         forward=args.forward or (),
         forward_commands=args.forward_commands,
+        web=web,
+        web_token=args.web_token,
+        web_tiles=Path(args.web_tiles) if args.web_tiles else None,
+        web_any_port=args.web_any_port,
     )
 
 

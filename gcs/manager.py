@@ -366,6 +366,12 @@ class Manager:
             mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 0.0,
         }
 
+    @property
+    def leader_start(self) -> np.ndarray | None:
+        """Where a scripted leader's path is anchored: its local position (NED m) as the
+        formation started, moved at a resume to where it stopped (None before)."""
+        return self._leader_start
+
     # ---- helpers ---------------------------------------------------------------
     def _ms(self, now: float) -> int:
         return int(now * 1000.0) & 0xFFFFFFFF

@@ -25,6 +25,7 @@ from gcs.forward import Forwarder
 from gcs.link import Link, make_link
 from gcs.manager import Manager, OperatorError, Outgoing, Phase
 from gcs.recorder import CycleCsv, Recorder
+from gcs.web import WebView
 from mission.model import Mission
 from mission.wire import FrameEncoder, Message, Signing, mavlink
 
@@ -131,6 +132,10 @@ async def run_live(
     signing_key: bytes | None = None,
     forward: Sequence[str] = (),
     forward_commands: bool = False,
+    web: tuple[str, int] | None = None,
+    web_token: str | None = None,
+    web_tiles: Path | None = None,
+    web_any_port: bool = False,
 ) -> dict:
     """Fly ``mission`` over real links until it is done or ``stop`` is set; returns the summary.
 
@@ -142,7 +147,9 @@ async def run_live(
     signed and only correctly signed new frames are heard (mission.wire.Signing); the
     summary's ``signing`` counts what was refused. ``forward`` links relay the vehicles'
     traffic to other ground software, read-only unless ``forward_commands``
-    (gcs/forward.py); the summary's ``forward`` counts what went each way.
+    (gcs/forward.py); the summary's ``forward`` counts what went each way. ``web``
+    (host, port) serves the operator's view there (gcs/web.py; ``web_any_port``: another
+    port if that one is taken), with ``web_token`` and the map tiles in ``web_tiles``.
     """
     stop = stop or asyncio.Event()
     clock = WallClock(speedup)
@@ -151,6 +158,7 @@ async def run_live(
     core = GroundStation(mission, recorder, csv_path, signing=signing)
     routes: dict[int, Link] = {}
     opened: list[Link] = []
+    view: WebView | None = None
 
     def send(frames: list[tuple[int, bytes]]) -> None:
         for sysid, frame in frames:
@@ -180,6 +188,21 @@ async def run_live(
             opened.append(link)
             log.info("listening on %s", link.name)
         await forwarder.open()
+        if web is not None:
+            view = WebView(
+                core, clock.now, lambda: {k.name: k.stats.as_dict() for k in opened},
+                *web, token=web_token, tiles=web_tiles,
+            )  # fmt: skip
+            try:
+                url = await view.start()
+            except OSError as err:
+                if not web_any_port:
+                    raise
+                log.warning("web view: %s:%d is taken (%s); another port", *web, err.strerror)
+                view.port = 0
+                url = await view.start()
+            log.info("web view: %s", url)
+            print(f"web view: {url}", flush=True)  # for the operator, even with --quiet
         period = 1.0 / (mission.gcs.rate * TICKS_PER_SETPOINT)
         next_status = 0.0
         loop = asyncio.get_running_loop()
@@ -209,6 +232,8 @@ async def run_live(
         for link in opened:
             link.close()
         forwarder.close()
+        if view is not None:
+            view.close()
         core.close()
     summary = core.manager.summary()
     summary["links"] = {link.name: link.stats.as_dict() for link in opened}
@@ -219,6 +244,8 @@ async def run_live(
         }
     if forward:
         summary["forward"] = forwarder.summary()
+    if view is not None:
+        summary["web"] = view.summary()
     if status is not None:
         print(format_summary(summary), file=status, flush=True)
     return summary

@@ -211,6 +211,21 @@ class GcsProcess:
         rest = self.proc.communicate()[1]
         raise AssertionError(f"the GCS never said where it listens:\n{''.join(self.lines)}{rest}")
 
+    def wait_for(self, pattern: str, timeout: float = 60.0) -> re.Match[str]:
+        """The first line logged (so far, or from now on) matching ``pattern``."""
+        for line in self.lines:
+            if m := re.search(pattern, line):
+                return m
+        end = time.monotonic() + timeout
+        assert self.proc.stderr is not None
+        for line in iter(self.proc.stderr.readline, ""):
+            self.lines.append(line)
+            if m := re.search(pattern, line):
+                return m
+            if time.monotonic() > end:
+                break
+        raise AssertionError(f"the GCS never logged {pattern!r}:\n{''.join(self.lines)[-3000:]}")
+
 
 #: What the CLI prints per vehicle once bound: where it listens (udpin), or where it
 #: sends and the local address it sends from (udpout).

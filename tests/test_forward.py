@@ -10,7 +10,6 @@ command (the formation flies on); ``--forward-commands`` lets the set through.
 from __future__ import annotations
 
 import json
-import re
 import threading
 import time
 from pathlib import Path
@@ -145,29 +144,6 @@ class Listener:
         self.conn.close()
 
 
-def forward_port(gcs: GcsProcess, kind: str) -> int:
-    """The port of the GCS's ``kind`` forward, from its log."""
-    pattern = re.compile(rf"forwarding to {kind}:127\.0\.0\.1:(\d+)")
-    for line in gcs.lines:
-        if m := pattern.search(line):
-            return int(m.group(1))
-    for line in iter(gcs.proc.stderr.readline, ""):
-        gcs.lines.append(line)
-        if m := pattern.search(line):
-            return int(m.group(1))
-    raise AssertionError("".join(gcs.lines))
-
-
-def wait_for(line: str, gcs: GcsProcess, timeout: float = 60.0) -> None:
-    end = time.monotonic() + timeout
-    for text in iter(gcs.proc.stderr.readline, ""):
-        gcs.lines.append(text)
-        if line in text:
-            return
-        assert time.monotonic() < end, "".join(gcs.lines)
-    raise AssertionError("".join(gcs.lines))
-
-
 pexpect = pytest.importorskip("pexpect")
 MAVPROXY = Path(PYTHON).parent / "mavproxy.py"
 
@@ -182,7 +158,7 @@ def test_mavproxy_and_a_pymavlink_listener_watch_the_formation_read_only(tmp_pat
                      "--summary", str(summary), "--tlog", str(tmp_path / "gcs.tlog"),
                      "--forward", f"udpout:127.0.0.1:{listener.port}",
                      "--forward", "tcpin:127.0.0.1:0")  # fmt: skip
-    tcp = forward_port(gcs, "tcpin")
+    tcp = int(gcs.wait_for(r"forwarding to tcpin:127\.0\.0\.1:(\d+)").group(1))
     sim = start_sim("--mission", str(PAPER), "--connect", f"udpout:127.0.0.1:{gcs.port}",
                     "--speedup", f"{SPEEDUP:g}", "--estimate-delay", "2")  # fmt: skip
     child = pexpect.spawn(
@@ -193,7 +169,7 @@ def test_mavproxy_and_a_pymavlink_listener_watch_the_formation_read_only(tmp_pat
     try:
         for sysid in range(1, 6):
             child.expect(rf"Detected vehicle {sysid}:1")
-        wait_for("phase formation", gcs)
+        gcs.wait_for("phase formation")
         time.sleep(2.0)
         land_speed = listener.param(3, "LAND_SPEED")  # a read: through
         listener.conn.mav.param_set_send(3, 1, b"LAND_SPEED", land_speed + 10,
@@ -245,7 +221,7 @@ def test_forward_commands_lets_a_peer_set_a_parameter(tmp_path):
     sim = start_sim("--mission", str(PAIR), "--connect", f"udpout:127.0.0.1:{gcs.port}",
                     "--speedup", f"{SPEEDUP:g}", "--estimate-delay", "2")  # fmt: skip
     try:
-        wait_for("phase formation", gcs)
+        gcs.wait_for("phase formation")
         before = listener.param(2, "LAND_SPEED")
         listener.conn.mav.param_set_send(2, 1, b"LAND_SPEED", before + 10,
                                          mavlink.MAV_PARAM_TYPE_INT16)  # fmt: skip
