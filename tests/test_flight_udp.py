@@ -36,7 +36,11 @@ def fly(tmp_path, *args, timeout=120):
     return json.loads(summary.read_text()), proc
 
 
-@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+@pytest.mark.parametrize(
+    # PX4's flavour: slow (it flies in process in test_manager, and real PX4 SIH by default)
+    "flavour",
+    ["ardupilot", pytest.param("px4", marks=pytest.mark.slow)],
+)
 def test_paper_formation_over_udp(tmp_path, flavour):
     summary, _ = fly(tmp_path, "--flavour", flavour, "--tlog", str(tmp_path / "gcs.tlog"))
     assert summary["phase"] == "done"
@@ -121,7 +125,11 @@ def wait_for(predicate, timeout):
     return predicate()
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
+@pytest.mark.parametrize(
+    # SIGKILL: slow (a real fleet killed so is torn down by default in test_real_stacks)
+    "sig",
+    [signal.SIGINT, signal.SIGTERM, pytest.param(signal.SIGKILL, marks=pytest.mark.slow)],
+)
 def test_fly_tears_down_both_processes(sig):
     proc = subprocess.Popen(
         [sys.executable, "-m", "flights.fly", PAPER, "--speedup", "4", "--quiet"],
