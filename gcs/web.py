@@ -10,8 +10,10 @@ page draws them under the map at the mission's reference; nothing else is served
 
 Bound to the loopback address unless asked otherwise; bound elsewhere, every request
 must carry ``?token=...`` (one is made up when none is given, and is in the URL
-printed). Everything runs on the GCS's own event loop; the cost of each state is
-measured (``summary``) and bench/web_cost.py puts it against the control loop's.
+printed). A WebSocket opened by a page from anywhere else (its Origin is not this
+server) is refused, so a site open in the operator's browser cannot fly the fleet.
+Everything runs on the GCS's own event loop; the cost of each state is measured
+(``summary``) and bench/web_cost.py puts it against the control loop's.
 """
 
 from __future__ import annotations
@@ -150,6 +152,13 @@ class WebView:
         if self.token and parse_qs(url.query).get("token", [""])[0] != self.token:
             return connection.respond(HTTPStatus.FORBIDDEN, "a token is needed: ?token=...\n")
         if url.path == "/ws":
+            # a page from elsewhere open in the operator's browser must not reach the
+            # controls (cross-site WebSocket hijacking): a browser's Origin must be ours
+            origin = request.headers.get("Origin")
+            if origin is not None and urlsplit(origin).netloc != request.headers.get("Host"):
+                self.refused += 1
+                log.warning("web view: a WebSocket from %s refused (not this page)", origin)
+                return connection.respond(HTTPStatus.FORBIDDEN, "cross-origin: refused\n")
             return None  # the WebSocket handshake goes on
         if url.path in ("/", "/index.html"):
             return _response(HTTPStatus.OK, "text/html; charset=utf-8", self._page)

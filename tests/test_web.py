@@ -153,7 +153,8 @@ def test_the_view_in_chromium_shows_the_fleet_as_flown_and_holds_it(tmp_path):
 
 def test_the_page_the_token_and_the_tiles_over_http(tmp_path):
     """Bound elsewhere than the loopback a token is required on the page, the WebSocket
-    and the tiles; tiles come only from the folder given; a malformed control is refused."""
+    and the tiles; tiles come only from the folder given; a WebSocket from another site's
+    page is refused; a malformed control is refused."""
     tiles = tmp_path / "tiles" / "17" / "68629"
     tiles.mkdir(parents=True)
     (tiles / "45860.png").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(64))
@@ -185,6 +186,9 @@ def test_the_page_the_token_and_the_tiles_over_http(tmp_path):
             ws_url = base.replace("http", "ws") + "ws"
             with pytest.raises(InvalidStatus):
                 async with connect(ws_url):
+                    pass
+            with pytest.raises(InvalidStatus):  # a page from elsewhere, even with the token
+                async with connect(f"{ws_url}?token={token}", origin="http://evil.example"):
                     pass
             async with connect(f"{ws_url}?token={token}") as ws:
                 hello = json.loads(await ws.recv())
