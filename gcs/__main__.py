@@ -5,7 +5,7 @@ Examples::
     python -m gcs mission/paper_table3.yaml
     python -m gcs mission/paper_table3.yaml --listen udpin:0.0.0.0:14550   # real SITL instances
     python -m gcs mission/paper_table3.yaml --speedup 5 --tlog runs/flight.tlog
-    python -m gcs mission/paper_table3.yaml --forward udpout:127.0.0.1:14550  # QGroundControl
+    python -m gcs mission/paper_table3.yaml --forward tcpin:127.0.0.1:5790  # QGC, MAVProxy
 """
 
 from __future__ import annotations

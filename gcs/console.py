@@ -59,7 +59,11 @@ class Console:
         if not words:
             return ""
         log.warning("operator: %s", " ".join(words))
-        answer = self._run(words[0].lower(), words[1:])
+        try:
+            answer = self._run(words[0].lower(), words[1:])
+        except Exception as err:  # an operator's command must never take the GCS down
+            log.exception("operator: %s failed", words[0])
+            answer = f"{words[0]} failed: {type(err).__name__}: {err}"
         log.warning("operator: -> %s", answer)
         return answer
 

@@ -3,8 +3,9 @@ MAVProxy's ``--out`` and mavlink-router do, and what they send relayed back.
 
 ``python -m gcs MISSION --forward URL`` (repeatable) opens one more link per URL,
 towards QGroundControl, MAVProxy, MAVSDK or a logger: ``udpout:HOST:PORT`` sends to
-a program listening there (QGroundControl listens on UDP 14550), ``tcpin:HOST:PORT``
-and ``udpin:HOST:PORT`` wait for programs to connect. Every frame heard from a
+a program listening there (QGroundControl listens on UDP 14550: not on a machine where
+the GCS itself listens there), ``tcpin:HOST:PORT`` and ``udpin:HOST:PORT`` wait for
+programs to connect. Every frame heard from a
 mission vehicle goes to every peer of every forward, byte for byte (signed frames
 stay signed). The GCS's own frames do not: the peers see the vehicles, not a second
 ground station.

@@ -341,6 +341,7 @@ class Manager:
         self.paused_since: float | None = None
         self.held: set[int] = set()
         self.operator_landed: set[int] = set()
+        self._land_next: dict[int, float] = {}  # when to ask a landed one for LAND again
         #: The last control cycle, for the record, and how many there have been.
         self.cycle: Cycle | None = None
         self.cycles = 0
@@ -958,6 +959,7 @@ class Manager:
             return self._end(now, True)
         leader = self.fleet.leader
         self._watch_for_losses(now)
+        self._keep_landing(now)
         out = self._bring_back(now, setpoint_due)
         if not setpoint_due:
             return out
@@ -982,7 +984,8 @@ class Manager:
             vel = np.array([c.vel[0], c.vel[1], 0.0])
             acc = np.array([c.acc[0], c.acc[1], 0.0])
             acc = drag.feedforward(acc, vel, self._drag(leader))
-            cmd = np.array([c.vel[0], c.vel[1], self._hold_altitude(leader)])
+            fresh = leader.fresh(now, self.gcs.stale_timeout)  # no climb from an old height
+            cmd = np.array([c.vel[0], c.vel[1], self._hold_altitude(leader) if fresh else 0.0])
             msg = ap.velocity_setpoint(leader.sysid, ms, cmd, acc, hold_yaw=False)
             out.append((leader.sysid, msg))
             self._leader_cmd = cmd
@@ -1026,6 +1029,8 @@ class Manager:
                 self._request_streams(s)
         for f in self.followers:
             task = self.tasks[f.sysid]
+            if f.sysid in self.operator_landed:
+                continue  # the operator landed it: never brought up again
             if f.reboots > task.reboots:
                 log.warning("%s (%d) rebooted: bringing it up again to rejoin", f.name, f.sysid)
                 self.tasks[f.sysid] = task = _Task(reboots=f.reboots, since=now)
@@ -1113,17 +1118,17 @@ class Manager:
             self.end_reason = "operator: " + ("abort to hold" if action == "abort" else "land all")
             self._set_phase(Phase.END, now, f"{self.end_action} ({self.end_reason})")
             return f"every vehicle to its {self.end_action} mode; the flight ends"
-        if action == "land":
-            assert s is not None
-            d = self._dialect(s)
-            self.operator_landed.add(s.sysid)
-            self.held.discard(s.sysid)
-            self.commands.submit(
-                s.sysid, d.set_mode(s.sysid, d.land), "mode " + d.mode_name(d.land)
-            )
-            return f"{s.name} ({s.sysid}) lands and leaves the formation"
         if self.phase != Phase.FORMATION:
             raise OperatorError(f"{action}: the formation is not flying ({self.phase.value})")
+        if action == "land":
+            assert s is not None
+            if self.external_leader and s.vehicle.is_leader:
+                raise OperatorError(f"land: {s.name} ({s.sysid}) is flown by someone else")
+            self.operator_landed.add(s.sysid)
+            self.held.discard(s.sysid)
+            self._rejoining.discard(s.sysid)
+            self._land(s, now)
+            return f"{s.name} ({s.sysid}) lands and leaves the formation"
         if action == "hold" and (s is None or s.vehicle.is_leader):
             if self.paused_since is not None:
                 return "already holding"
@@ -1134,6 +1139,20 @@ class Manager:
             self.held.add(s.sysid)
             return f"{s.name} ({s.sysid}) holds, out of the formation until resume"
         return self._resume(now)
+
+    def _land(self, s: VehicleState, now: float) -> None:
+        """Ask an operator-landed vehicle for its land mode (again every MODE_RETRY s while
+        it is armed and not in it)."""
+        d = self._dialect(s)
+        self._land_next[s.sysid] = now + MODE_RETRY
+        self.commands.submit(s.sysid, d.set_mode(s.sysid, d.land), "mode " + d.mode_name(d.land))
+
+    def _keep_landing(self, now: float) -> None:
+        for sysid in self.operator_landed:
+            s = self.fleet.vehicles[sysid]
+            due = now >= self._land_next.get(sysid, 0.0) and not self.commands.busy(sysid)
+            if due and s.armed and s.custom_mode != self._dialect(s).land:
+                self._land(s, now)
 
     def _resume(self, now: float) -> str:
         """The formation flown on after the operator's holds: the held followers back

@@ -111,6 +111,27 @@ class Snapshots:
             "path_version": self._update_path(),
         }
 
+    def sample(self, now: float) -> None:
+        """Keep the recent past without building a state (no page open): positions and
+        slot errors every HISTORY_EVERY s."""
+        if now < self._next_sample:
+            return
+        self._next_sample = now + HISTORY_EVERY
+        m = self.m
+        flying = m.phase == Phase.FORMATION and m.paused_since is None
+        positions = {
+            s.sysid: [round(float(s.common_pos[0]), 2), round(float(s.common_pos[1]), 2)]
+            for s in m.fleet.vehicles.values()
+            if s.common_pos is not None and np.all(np.isfinite(s.common_pos))
+        }
+        errors = [
+            round(float(e), 2)
+            if flying and math.isfinite(e) and f.sysid not in m.held | m.operator_landed
+            else None
+            for f, e in zip(m.followers, m.last_errors, strict=True)
+        ]
+        self._history.append((round(now, 2), positions, errors))
+
     def _progress(self, now: float) -> dict[str, Any]:
         m = self.m
         out: dict[str, Any] = {

@@ -149,8 +149,15 @@ class WebView:
     # ---- HTTP ----------------------------------------------------------------------------
     def _http(self, connection: ServerConnection, request: Request) -> Response | None:
         url = urlsplit(request.path)
-        if self.token and parse_qs(url.query).get("token", [""])[0] != self.token:
-            return connection.respond(HTTPStatus.FORBIDDEN, "a token is needed: ?token=...\n")
+        if self.token:
+            given = parse_qs(url.query).get("token", [""])[0]
+            if not secrets.compare_digest(given.encode(), self.token.encode()):
+                return connection.respond(HTTPStatus.FORBIDDEN, "a token is needed: ?token=\n")
+        elif request.headers.get("Host") not in self._loopback_hosts():
+            # no token on the loopback address: a page whose own name was made to point
+            # here (DNS rebinding) must not get in, so only our own names are served
+            self.refused += 1
+            return connection.respond(HTTPStatus.FORBIDDEN, "not this server's name\n")
         if url.path == "/ws":
             # a page from elsewhere open in the operator's browser must not reach the
             # controls (cross-site WebSocket hijacking): a browser's Origin must be ours
@@ -165,6 +172,11 @@ class WebView:
         if url.path.startswith("/tiles/") and self.tiles is not None:
             return self._tile(connection, url.path.removeprefix("/tiles/"))
         return connection.respond(HTTPStatus.NOT_FOUND, "not found\n")
+
+    def _loopback_hosts(self) -> set[str]:
+        """The Host headers a browser sends for this loopback server."""
+        names = {"localhost", "127.0.0.1", "[::1]", f"[{self.host}]", self.host}
+        return {f"{name}:{self.port}" for name in names}
 
     def _tile(self, connection: ServerConnection, name: str) -> Response:
         parts = name.removesuffix(".png").split("/")
@@ -226,8 +238,10 @@ class WebView:
                 failed = True
 
     def push(self) -> None:
-        """One state to every page open (nothing is built when none is)."""
+        """One state to every page open; with none, only the recent past is kept (for a
+        page opened later)."""
         if not self.clients:
+            self.snapshots.sample(self.now())
             return
         t0 = time.perf_counter()
         state = self.snapshots.state(self.now(), self.links())

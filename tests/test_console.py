@@ -120,14 +120,17 @@ def test_the_operator_controls_are_typed_as_the_web_view_clicks_them() -> None:
     import asyncio
 
     from gcs.console import Console
-    from gcs.manager import Manager
+    from gcs.manager import Manager, Phase
     from mission.loader import load_mission
 
     manager = Manager(load_mission(PAIR))
     console = Console([], asyncio.Event(), operate=lambda a, s: manager.operate(a, s, 0.0))
     assert console.handle("hold") == "hold: the formation is not flying (connect)"
+    # before the formation a landed vehicle would be brought up again: refused
+    assert console.handle("land 2") == "land: the formation is not flying (connect)"
+    manager.phase = Phase.FORMATION
     assert console.handle("land 2") == "follower (2) lands and leaves the formation"
-    (sent,) = [m for _, m in manager.tick(0.0) if m.get_type() == "COMMAND_LONG"]
+    (sent,) = [m for _, m in manager.commands.tick(0.0) if m.get_type() == "COMMAND_LONG"]
     assert sent.command == mavlink.MAV_CMD_DO_SET_MODE and sent.param2 == 9  # LAND
     assert console.handle("resume 2") == "resume is for the whole fleet, not one vehicle"
     assert console.handle("land x") == "land: 'x' is not a sysid (1-255)"

@@ -148,17 +148,20 @@ def test_controls_that_cannot_be_taken_are_refused_saying_why():
     def on_frame(sim, station):
         m = station.manager
         if m.formation_start is None and not refused and m.phase.value == "prepare":
-            for action, sysid in (("hold", None), ("resume", 3), ("fly", None), ("hold", 9)):
+            for action, sysid in (
+                ("hold", None), ("land", 2), ("resume", 3), ("fly", None), ("hold", 9)
+            ):  # fmt: skip
                 try:
                     station.operate(action, sysid, sim.t, "test")
                 except OperatorError as err:
                     refused.append(str(err))
-        if m.formation_start is not None and len(refused) == 4:
+        if m.formation_start is not None and len(refused) == 5:
             refused.append(station.operate("resume", None, sim.t, "test"))
 
     fly_offline(straight(4.0), on_frame=on_frame)
     assert refused == [
         "hold: the formation is not flying (prepare)",
+        "land: the formation is not flying (prepare)",  # the bring-up would undo it
         "resume is for the whole fleet, not one vehicle",
         "unknown action 'fly'; one of hold, land, resume, abort",
         "hold: sysid 9 is not a mission vehicle",

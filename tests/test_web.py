@@ -208,3 +208,23 @@ def test_the_page_the_token_and_the_tiles_over_http(tmp_path):
     finally:
         gcs.proc.kill()
         gcs.proc.communicate(timeout=10)
+
+
+def test_on_the_loopback_only_its_own_names_are_served():
+    """No token on 127.0.0.1: a page whose own name was pointed here (DNS rebinding) sends
+    its own name as Host and is refused; the server's names are served."""
+    gcs = GcsProcess(PAPER, "--web", "127.0.0.1:0", "--quiet")
+    try:
+        port = int(gcs.wait_for(r"web view: http://127\.0\.0\.1:(\d+)/").group(1))
+        for host, status in ((f"127.0.0.1:{port}", 200), (f"localhost:{port}", 200),
+                             (f"evil.example:{port}", 403)):  # fmt: skip
+            request = urllib.request.Request(f"http://127.0.0.1:{port}/", headers={"Host": host})
+            try:
+                with urllib.request.urlopen(request, timeout=5) as r:
+                    got = r.status
+            except urllib.error.HTTPError as err:
+                got = err.code
+            assert got == status, (host, got)
+    finally:
+        gcs.proc.kill()
+        gcs.proc.communicate(timeout=10)
