@@ -13,6 +13,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pytest
 from conftest import SHARED_TLOGS, needs_tlogs
 
 from flights.fleets import die_with_parent, free_udp_port
@@ -71,6 +72,7 @@ def external(text: str, extra: str) -> str:
     return text.split("leader:\n  mode: scripted")[0] + extra
 
 
+@pytest.mark.slow  # its twin, a real flight's replayed leader below, runs by default
 def test_followers_form_on_a_replayed_leader_as_in_a_live_flight(tmp_path):
     # a leader-only flight of the paper's profile, recorded by our GCS; it hovers 10 s
     # first, so the followers' start-up (a little later than its own) does not matter,
