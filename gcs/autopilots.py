@@ -204,6 +204,15 @@ def velocity_setpoint(
     return _position_target(target, time_boot_ms, mask, vel=vel, acc=acc)
 
 
+def trajectory_setpoint(
+    target: int, time_boot_ms: int, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray
+) -> Message:
+    """SET_POSITION_TARGET_LOCAL_NED with position (local NED, m), velocity and acceleration
+    feedforward; yaw bits ignored (ArduCopter faces the direction of travel)."""
+    mask = IGNORE_YAW | IGNORE_YAW_RATE
+    return _position_target(target, time_boot_ms, mask, pos=pos, vel=vel, acc=acc)
+
+
 def position_setpoint(target: int, time_boot_ms: int, pos: np.ndarray) -> Message:
     """SET_POSITION_TARGET_LOCAL_NED with a position (the vehicle's local NED, m), yaw held."""
     return _position_target(target, time_boot_ms, IGNORE_VEL | IGNORE_ACC | IGNORE_YAW, pos=pos)

@@ -38,9 +38,7 @@ Preparation of one vehicle:
 
 Formation: each new leader LOCAL_POSITION_NED runs the law (gcs/formation.py)
 and sends every follower its setpoint; the supervisor drives a scripted
-leader at ``gcs.rate`` by its script's velocity and acceleration (velocity-only
-setpoints, as the followers get, so that if the GCS dies every vehicle coasts
-and stops the same way). Failsafes: a leader out of hand — stale (no update
+leader at ``gcs.rate``. Failsafes: a leader out of hand — stale (no update
 for ``gcs.stale_timeout``), disarmed, or (one the GCS flies) out of its
 guided mode — makes followers hold (zero velocity) until it is back, when the
 law restarts; the law restarts too when the leader's time goes back (a
@@ -974,21 +972,14 @@ class Manager:
             and leader.sysid not in self.operator_landed
         ):
             # the scripted leader flies the profile's path from where the formation started
-            # The script's velocity and acceleration, velocity-only as the followers' (no
-            # yaw: ArduCopter faces its travel), and the takeoff altitude held: if the GCS
-            # dies every vehicle coasts and stops the same way (a timed-out ArduCopter
-            # position + velocity target pulls the leader back into its followers). No
-            # pull onto the script's path either: the law's feedforward is the script's
-            # motion, and the formation is flown relative to where the leader really is.
             c = self.profile.at(t_rel)
+            pos = self._leader_start.copy()
+            pos[:2] += self.profile.path(t_rel)
             vel = np.array([c.vel[0], c.vel[1], 0.0])
             acc = np.array([c.acc[0], c.acc[1], 0.0])
             acc = drag.feedforward(acc, vel, self._drag(leader))
-            fresh = leader.fresh(now, self.gcs.stale_timeout)  # no climb from an old height
-            cmd = np.array([c.vel[0], c.vel[1], self._hold_altitude(leader) if fresh else 0.0])
-            msg = ap.velocity_setpoint(leader.sysid, ms, cmd, acc, hold_yaw=False)
-            out.append((leader.sysid, msg))
-            self._leader_cmd = cmd
+            out.append((leader.sysid, ap.trajectory_setpoint(leader.sysid, ms, pos, vel, acc)))
+            self._leader_cmd = vel
         why = self._out_of_hand(leader, now)
         if why == "stale" and self._may_coast(leader, now):
             if not self._leader_stale:

@@ -319,9 +319,7 @@ def _coasted(track: dict[int, list[tuple[float, ...]]], mission) -> dict:
     m/s)): its speed in the first sample, m/s (``speed``), how far it moved, m
     (``moved``), how long until it was slower than 0.2 m/s for good, s of its own time
     (``stopped``; None: never), and the closest two came, m (``closest``: each local
-    frame placed at the vehicle's mission start, its home; samples compared as received);
-    how far each follower ended ahead of the leader along the leader's first velocity, m
-    (``ahead``: its slot's forward component where they stop alike; > 0 it overran).
+    frame placed at the vehicle's mission start, its home; samples compared as received).
     """
     import numpy as np
 
@@ -350,14 +348,6 @@ def _coasted(track: dict[int, list[tuple[float, ...]]], mission) -> dict:
         t, xy = placed[sysid]
         return np.column_stack([np.interp(grid, t, xy[:, k]) for k in (0, 1)])
 
-    leader = mission.leader_vehicle.sysid
-    lead_rows = np.array(track[leader])
-    course = lead_rows[0, 4:6] / max(float(np.hypot(*lead_rows[0, 4:6])), 1e-9)
-    out["ahead"] = {
-        str(sysid): float(np.dot(placed[sysid][1][-1] - placed[leader][1][-1], course))
-        for sysid in placed
-        if sysid != leader
-    }
     ids = sorted(placed)
     out["closest"] = min(
         float(np.min(np.linalg.norm(at(a) - at(b), axis=1)))

@@ -146,8 +146,8 @@ def test_the_paper_formation_in_wind_gusts_and_noisy_telemetry(direction, seed):
     ``position_filter`` 0.6 s. Formed within 7 s, straight legs RMS <= 0.1 m, turn
     peak <= 0.3 m, no two vehicles within 0.7 m; the first leg, which holds the end of
     forming (0.070 m in calm air), within 0.11 m. Measured over 8 seeds: formed in
-    2.6-2.8 s, first leg 0.077-0.098 m, other straight legs 0.040-0.069 m, turn peak
-    0.092-0.133 m, separation 0.97-1.03 m."""
+    3.3-3.5 s, first leg 0.088-0.102 m, other straight legs 0.057-0.069 m, turn peak
+    0.087-0.143 m, separation 0.96-0.99 m."""
     env = Environment(
         wind=Wind(speed=3.0, direction=math.radians(direction), gusts=0.6),
         noise=Noise(position=0.1, velocity=0.05),
