@@ -91,15 +91,9 @@ class Snapshots:
             np.round(np.degrees(yaw), 1).tolist(), strict=True,
         )  # fmt: skip
         vehicles = [self._vehicle(s, now, *c) for s, c in zip(states, columns, strict=True)]
-        by_sysid = {v["sysid"]: v for v in vehicles}
         known = [v["pos"] for v in vehicles if v["pos"] is not None]
         closest = min_separation(np.array(known))[0] if len(known) > 1 else math.nan
-        if now >= self._next_sample:
-            self._next_sample = now + HISTORY_EVERY
-            self._history.append(
-                (round(now, 2), {v["sysid"]: v["pos"][:2] for v in vehicles if v["pos"]},
-                 [by_sysid[f.sysid]["error"] for f in m.followers])
-            )  # fmt: skip
+        self.sample(now)
         return {
             "type": "state",
             "t": round(now, 2),
@@ -112,8 +106,8 @@ class Snapshots:
         }
 
     def sample(self, now: float) -> None:
-        """Keep the recent past without building a state (no page open): positions and
-        slot errors every HISTORY_EVERY s."""
+        """Keep the recent past (for a page opened later): positions and slot errors every
+        HISTORY_EVERY s, with or without a page open."""
         if now < self._next_sample:
             return
         self._next_sample = now + HISTORY_EVERY

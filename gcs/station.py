@@ -178,7 +178,8 @@ async def run_live(
     def on_message(link: Link, msg: Message, frame: bytes) -> None:
         routes.setdefault(msg.get_srcSystem(), link)
         send(core.receive(msg, frame, clock.now()))
-        forwarder.relay(msg, frame)
+        if forward:
+            forwarder.relay(msg, frame)
 
     names = list(links) if links else [*mission.gcs.links, *_vehicle_links(mission)]
     try:
