@@ -46,9 +46,9 @@ TARGETS = {255: 1.0, 5: 100.0}  # N: real-time factor with telemetry
 
 
 @njit(cache=True)
-def _kernel_frames(state, throttle, alloc, qp, drag, dt, landed, n_steps):
+def _kernel_frames(state, throttle, alloc, qp, drag, wind, dt, landed, n_steps):
     for _ in range(n_steps):
-        physics.rk4_step(state, throttle, alloc, qp, drag, dt, landed)
+        physics.rk4_step(state, throttle, alloc, qp, drag, wind, dt, landed)
 
 
 def real_time_factor(frame: Callable[[], object], min_wall: float) -> tuple[float, float]:
@@ -86,7 +86,7 @@ def bench_kernel(n: int, min_wall: float) -> float:
 
     def frame() -> None:
         _kernel_frames(
-            v.state, throttle, v.alloc, v.qp, v.drag, PHYSICS_DT, landed, STEPS_PER_FRAME
+            v.state, throttle, v.alloc, v.qp, v.drag, v.wind, PHYSICS_DT, landed, STEPS_PER_FRAME
         )
 
     return real_time_factor(frame, min_wall)[0]

@@ -47,6 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment, linprog
+from scipy.spatial import cKDTree
 
 #: A command that lost more than this fraction of its speed is blocked ...
 BLOCKED = 0.5
@@ -112,30 +113,30 @@ def filter_commands(
     now_for = _time_to_go(ahead, vel[:, :2])
     then_for = _time_to_go(ahead, intent)
     d_s = limits.separation
-    for k in range(m):
-        i = rows[k]
-        if not (active[k] and known[i]):
-            continue
-        rel_pos = pos[:, :2] - pos[i, :2]  # from i to each other
-        dist = np.hypot(rel_pos[:, 0], rel_pos[:, 1])
-        near = known & (dist < limits.reach) & (np.abs(pos[:, 2] - pos[i, 2]) < d_s)
-        near[i] = False
-        if not near.any():
-            continue
-        nearest[k] = float(dist[near].min())
-        near &= dist > 1e-6  # a vehicle at the very same point gives no direction
-        j = np.flatnonzero(near)
-        h = limits.horizon
-        course = (
-            (dist[j] <= d_s)
-            | (_closest(rel_pos[j], vel[i, :2], now_for[i], vel[j, :2], now_for[j], h) < d_s)
-            | (_closest(rel_pos[j], intent[i], then_for[i], intent[j], then_for[j], h) < d_s)
+    h = limits.horizon
+    ks, js, dist, rel = _neighbours(pos, rows, active & known[rows], known, limits)
+    np.minimum.at(nearest, ks, dist)
+    apart = dist > 1e-6  # a vehicle at the very same point gives no direction
+    ks, js, dist, rel = ks[apart], js[apart], dist[apart], rel[apart]
+    i = rows[ks]
+    course = dist <= d_s
+    for mine, my_time, theirs, their_time in (
+        (vel[i, :2], now_for[i], vel[js, :2], now_for[js]),
+        (intent[i], then_for[i], intent[js], then_for[js]),
+    ):
+        # the exact closest approach bounds the sampled one from below: only the pairs
+        # it puts inside the separation are sampled
+        maybe = ~course & (_closest_exact(rel, mine, my_time, theirs, their_time, h) < d_s)
+        course[maybe] = (
+            _closest(rel[maybe], mine[maybe], my_time[maybe], theirs[maybe], their_time[maybe], h)
+            < d_s
         )
-        j = j[course]
-        if not len(j):
-            continue
-        normals = -rel_pos[j] / dist[j, None]  # from each other to i
-        allowed = _stop_speed(dist[j] - d_s, limits.reaction, limits.brake)
+    ks, js, dist, rel = ks[course], js[course], dist[course], rel[course]
+    for k in np.unique(ks):
+        pair = ks == k
+        j = js[pair]
+        normals = -rel[pair] / dist[pair, None]  # from each other to i
+        allowed = _stop_speed(dist[pair] - d_s, limits.reaction, limits.brake)
         share = np.where(commanded[j], 0.5, 1.0)
         bounds = np.einsum("ij,ij->i", normals, vel[j, :2]) - share * allowed
         safe = _closest_feasible(cmd[k], normals, bounds)
@@ -156,6 +157,33 @@ def filter_commands(
     return Filtered(out, changed, nearest)
 
 
+def _neighbours(
+    pos: np.ndarray, rows: np.ndarray, filtered: np.ndarray, known: np.ndarray, limits: Limits
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every (follower k, other vehicle j) pair that counts for the filter: k ``filtered``
+    (M,), j known, horizontally nearer than ``reach`` and vertically than the
+    separation. Returns k (P,), j (P,), the horizontal distance (P,), m, and the offset
+    from k's vehicle to j (P, 2), m. Found with a k-d tree: O(N log N), not O(N²)."""
+    empty = np.zeros(0, dtype=int)
+    others = np.flatnonzero(known)
+    mine = np.flatnonzero(filtered)
+    if not len(mine) or len(others) < 2:
+        return empty, empty, np.zeros(0), np.zeros((0, 2))
+    pairs = others[cKDTree(pos[others, :2]).query_pairs(limits.reach, output_type="ndarray")]
+    a, b = np.concatenate([pairs, pairs[:, ::-1]]).T  # both ways round
+    k_of = np.full(len(pos), -1)
+    k_of[rows[mine]] = mine
+    mine_first = k_of[a] >= 0
+    ks, js = k_of[a[mine_first]], b[mine_first]
+    i = rows[ks]
+    rel = pos[js, :2] - pos[i, :2]  # from k's vehicle to each other
+    dist = np.hypot(rel[:, 0], rel[:, 1])
+    keep = (js != i) & (dist < limits.reach) & (np.abs(pos[js, 2] - pos[i, 2]) < limits.separation)
+    order = np.lexsort((js, ks))  # by follower, then by vehicle: as they are numbered
+    order = order[keep[order]]
+    return ks[order], js[order], dist[order], rel[order]
+
+
 def _time_to_go(ahead: np.ndarray, vel: np.ndarray) -> np.ndarray:
     """How long each vehicle flies ``ahead`` m at its velocity (N, 2), s (inf: on and on)."""
     speed = np.hypot(vel[:, 0], vel[:, 1])
@@ -171,19 +199,49 @@ _SAMPLES = np.linspace(0.0, 1.0, 31)
 def _closest(
     rel_pos: np.ndarray,
     mine: np.ndarray,
-    my_time: float,
+    my_times: np.ndarray,
     theirs: np.ndarray,
     their_times: np.ndarray,
     horizon: float,
 ) -> np.ndarray:
-    """How near i comes to each other within ``horizon`` s if each flies its velocity
-    (``mine`` (2,), ``theirs`` (K, 2)) for its time (then stops where it is), m;
-    ``rel_pos`` (K, 2) from i to each other."""
+    """How near each pair comes within ``horizon`` s if each flies its velocity (``mine``,
+    ``theirs`` (P, 2)) for its time (``my_times``, ``their_times`` (P,), s; then stops where
+    it is), m; ``rel_pos`` (P, 2) from the first of each pair to the second."""
     t = _SAMPLES * horizon  # (S,)
-    me = np.minimum(t, my_time)[:, None] * mine  # (S, 2)
+    me = np.minimum(t[None, :], my_times[:, None])[:, :, None] * mine[:, None, :]  # (P, S, 2)
     them = np.minimum(t[None, :], their_times[:, None])[:, :, None] * theirs[:, None, :]
-    gap = rel_pos[:, None, :] + them - me[None, :, :]  # (K, S, 2)
-    return np.min(np.hypot(gap[..., 0], gap[..., 1]), axis=1)
+    gap = rel_pos[:, None, :] + them - me  # (P, S, 2)
+    return np.min(np.hypot(gap[..., 0], gap[..., 1]), axis=1, initial=math.inf)
+
+
+def _closest_exact(
+    rel_pos: np.ndarray,
+    mine: np.ndarray,
+    my_times: np.ndarray,
+    theirs: np.ndarray,
+    their_times: np.ndarray,
+    horizon: float,
+) -> np.ndarray:
+    """``_closest`` over the whole horizon, not at its samples (so never larger), m: each
+    pair's offset moves linearly between the instants either stops, so its least norm
+    on each of those (at most three) pieces is a projection."""
+    t1 = np.minimum(np.minimum(my_times, their_times), horizon)
+    t2 = np.minimum(np.maximum(my_times, their_times), horizon)
+    best = np.full(len(rel_pos), math.inf)
+    start = rel_pos.astype(float)
+    for t_from, t_to in ((np.zeros_like(t1), t1), (t1, t2), (t2, np.full_like(t2, horizon))):
+        flying_me = (my_times > t_from)[:, None]
+        flying_them = (their_times > t_from)[:, None]
+        w = np.where(flying_them, theirs, 0.0) - np.where(flying_me, mine, 0.0)  # (P, 2)
+        span = np.maximum(t_to - t_from, 0.0)
+        ww = np.einsum("ij,ij->i", w, w)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tau = np.where(ww > 0.0, -np.einsum("ij,ij->i", start, w) / ww, 0.0)
+        tau = np.clip(tau, 0.0, span)
+        at = start + tau[:, None] * w
+        best = np.minimum(best, np.hypot(at[:, 0], at[:, 1]))
+        start = start + span[:, None] * w
+    return best
 
 
 def _stop_speed(gap: np.ndarray, reaction: float, brake: float) -> np.ndarray:

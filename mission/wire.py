@@ -14,7 +14,9 @@ serial) keep the undecoded tail for the next read.
 
 from __future__ import annotations
 
+import binascii
 import hashlib
+import struct
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -311,9 +313,41 @@ class FrameDecoder:
         return msg
 
 
+#: Each byte's bits reversed: MAVLink's CRC (X.25, CRC-16/MCRF4XX: reflected, polynomial
+#: 0x1021, start 0xFFFF) is the bit-reversal of binascii's CRC-CCITT (the same polynomial, not
+#: reflected) over bit-reversed bytes, which runs in C.
+_REVERSED = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
+
+
+def x25_crc(data: bytes) -> int:
+    """MAVLink's X.25 checksum of ``data`` (pymavlink's ``x25crc(data).crc``)."""
+    c = binascii.crc_hqx(data.translate(_REVERSED), 0xFFFF)
+    return (_REVERSED[c & 0xFF] << 8) | _REVERSED[c >> 8]
+
+
+def _payload_only(mav: Any, crc_extra: int, payload: bytes, force_mavlink1: bool = False) -> bytes:
+    return payload
+
+
+def payload_of(msg: Message) -> bytes:
+    """A message's MAVLink 2 payload, its trailing zeros trimmed (one byte kept), as
+    pymavlink packs it: its generated ``pack`` with the framing step left out."""
+    msg._pack = _payload_only  # the generated pack() ends in self._pack(mav, crc, payload)
+    try:
+        payload = msg.pack(None)
+    finally:
+        del msg._pack
+    return payload.rstrip(b"\0") or b"\0"
+
+
 class FrameEncoder:
     """Packs messages as MAVLink 2 frames from one (sysid, compid), with its own sequence;
-    signed when given a Signing."""
+    signed when given a Signing.
+
+    Unsigned frames are framed here (the header, and the checksum in C: ``x25_crc``),
+    byte for byte as pymavlink frames them at a third of its cost; signed ones by pymavlink.
+    """
 
     def __init__(self, sysid: int, compid: int, signing: Signing | None = None) -> None:
         self._mav = mavlink.MAVLink(None, sysid, compid)
@@ -326,10 +360,20 @@ class FrameEncoder:
             self._mav.signing.sign_outgoing = True
 
     def encode(self, msg: Message) -> bytes:
+        seq = self._mav.seq
         if self.signing is not None:
             self._mav.signing.timestamp = self.signing.next_timestamp()
-        frame = bytes(msg.pack(self._mav))
-        self._mav.seq = (self._mav.seq + 1) % 256
+            frame = bytes(msg.pack(self._mav))
+        else:
+            payload = payload_of(msg)
+            msg_id = type(msg).id  # not msg.id: STATUSTEXT has a field of that name
+            head = _HEADER_V2.pack(
+                STX_V2, len(payload), 0, 0, seq, self.sysid, self.compid, msg_id & 0xFFFF,
+                msg_id >> 16,
+            )  # fmt: skip
+            crc = x25_crc(head[1:] + payload + bytes((msg.crc_extra,)))
+            frame = head + payload + crc.to_bytes(2, "little")
+        self._mav.seq = (seq + 1) % 256
         return frame
 
 

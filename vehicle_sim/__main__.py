@@ -238,7 +238,7 @@ async def _run(sim: Simulator, speedup: float, duration: float | None) -> int:
     lost = ""
     if sim.link is not None:
         lost = f"; datagrams lost {sim.link.lost_up} sent, {sim.link.lost_down} received"
-    print(f"vehicle_sim: stopped at t = {sim.t:.1f} s{lost}", flush=True)
+    print(f"vehicle_sim: stopped at t = {sim.t:.1f} s{lost}; {sim.lag.describe()}", flush=True)
     return 0
 
 

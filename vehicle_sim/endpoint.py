@@ -688,6 +688,10 @@ def _param_id(raw: str | bytes) -> str:
     return raw.rstrip("\x00")
 
 
+#: Largest datagram a vehicle sends, bytes: several frames under a 1500-byte path MTU.
+DATAGRAM_BYTES = 1200
+
+
 class VehicleSocket(asyncio.DatagramProtocol):
     """One vehicle's UDP socket: ``udpout`` (send to a GCS) or ``udpin`` (listen).
 
@@ -743,11 +747,21 @@ class VehicleSocket(asyncio.DatagramProtocol):
         pass  # e.g. ICMP port unreachable while no GCS listens yet: keep going
 
     def send(self, frames: list[bytes]) -> None:
+        """Send ``frames`` to every peer, as few datagrams as fit in DATAGRAM_BYTES each
+        (as ArduPilot packs its UDP output)."""
         if self.transport is None or not frames:
             return
+        datagrams: list[bytes] = []
+        batch = b""
+        for frame in frames:
+            if batch and len(batch) + len(frame) > DATAGRAM_BYTES:
+                datagrams.append(batch)
+                batch = b""
+            batch += frame
+        datagrams.append(batch)
         for peer in self.peers:
-            for frame in frames:
-                self.transport.sendto(frame, peer)
+            for datagram in datagrams:
+                self.transport.sendto(datagram, peer)
 
     def close(self) -> None:
         if self.transport is not None:

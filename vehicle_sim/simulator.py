@@ -53,6 +53,42 @@ class VehicleSpec:
     connection: Connection | None = None
 
 
+class LagMeter:
+    """How late each live frame ran, wall seconds after its due time, in a fixed
+    histogram (1 ms bins to 10 s): bounded memory however long the flight."""
+
+    BIN = 0.001
+    BINS = 10_000
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(self.BINS + 1, dtype=np.int64)
+        self.max = 0.0
+
+    def add(self, late: float) -> None:
+        late = max(late, 0.0)
+        self.max = max(self.max, late)
+        self.counts[min(int(late / self.BIN), self.BINS)] += 1
+
+    @property
+    def frames(self) -> int:
+        return int(self.counts.sum())
+
+    def quantile(self, q: float) -> float:
+        """The ``q`` quantile of the lateness, s (to the bin above; 0 with no frame)."""
+        n = self.frames
+        if not n:
+            return 0.0
+        i = int(np.searchsorted(np.cumsum(self.counts), q * n))
+        return min((i + 1) * self.BIN, self.max)
+
+    def describe(self) -> str:
+        return (
+            f"behind real time p50 {self.quantile(0.5) * 1e3:.0f} ms, "
+            f"p99 {self.quantile(0.99) * 1e3:.0f} ms, max {self.max * 1e3:.0f} ms "
+            f"over {self.frames} frames"
+        )
+
+
 class Simulator:
     """N vehicles in one process, stepped together."""
 
@@ -116,6 +152,8 @@ class Simulator:
         #: Simulation time each vehicle (re)booted at, s: its own clock is t − boot_at.
         self.boot_at = [0.0] * len(self.specs)
         self.options, self.epoch = options, epoch
+        #: How late live frames ran against the wall clock (``run``).
+        self.lag = LagMeter()
 
     @property
     def n(self) -> int:
@@ -216,14 +254,22 @@ class Simulator:
                 on_open(sockets)
             wall0 = time.monotonic() - self.t / speedup
             while not stop.is_set():
-                now = (time.monotonic() - wall0) * speedup
+                wall = time.monotonic() - wall0
+                now = wall * speedup
                 if duration is not None and now >= duration:
                     break
-                for i, frame in self.advance_to(now):
-                    sockets[i].send([frame])
-                next_frame = (self._frames + 1) * FRAME_DT
-                delay = max(0.0, next_frame / speedup - (time.monotonic() - wall0))
-                await asyncio.sleep(delay)
+                due = (self._frames + 1) * FRAME_DT
+                if due <= now + 1e-9:
+                    # one frame at a time, the sockets read between frames: a simulator
+                    # behind real time still hears its ground station
+                    self.lag.add(wall - due / speedup)
+                    by_socket: dict[int, list[bytes]] = {}
+                    for i, frame in self.step_frame():
+                        by_socket.setdefault(i, []).append(frame)
+                    for i, frames in by_socket.items():
+                        sockets[i].send(frames)
+                    due += FRAME_DT
+                await asyncio.sleep(max(0.0, due / speedup - (time.monotonic() - wall0)))
         finally:
             for sock in sockets:
                 sock.close()
