@@ -202,6 +202,59 @@ class Signing:
         return max(self.streams.values(), default=0)
 
 
+@dataclass(frozen=True)
+class _Plain:
+    """A message type whose fields are all numbers (no array, no text): decoded here."""
+
+    cls: type
+    unpacker: struct.Struct
+    orders: tuple[int, ...]
+    crc_extra: int
+
+
+def _plain_types() -> dict[int, _Plain]:
+    plain = {}
+    for msg_id, cls in mavlink.mavlink_map.items():
+        if all(n == 1 for n in cls.lengths) and "char" not in cls.fieldtypes:
+            plain[msg_id] = _Plain(cls, cls.unpacker, tuple(cls.orders), cls.crc_extra)
+    return plain
+
+
+_PLAIN = _plain_types()
+
+
+def decode_plain(frame: bytes) -> Message | None:
+    """Decode a MAVLink 2 frame of a type with only number fields (the telemetry and the
+    commands that make up nearly all traffic) as pymavlink's ``MAVLink.decode`` does, at
+    a third of its cost; None for any other frame (MAVLink 1, arrays, text), which
+    pymavlink decodes. ``frame`` is one whole frame (``frame_length`` long). Raises
+    MAVError on a bad checksum, as pymavlink does. A signature is not checked here
+    (``Signing.check``)."""
+    if frame[0] != STX_V2:
+        return None
+    msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
+    plain = _PLAIN.get(msg_id)
+    if plain is None:
+        return None
+    mlen = frame[1]
+    end = 10 + mlen
+    crc = frame[end] | frame[end + 1] << 8
+    if x25_crc(frame[1:end] + bytes((plain.crc_extra,))) != crc:
+        raise mavlink.MAVError(f"invalid MAVLink CRC in msgID {msg_id}")
+    size = plain.unpacker.size
+    payload = frame[10:end]
+    if mlen < size:
+        payload += bytes(size - mlen)  # MAVLink 2 trims trailing zeros
+    values = plain.unpacker.unpack(payload[:size])
+    msg = plain.cls(*[values[k] for k in plain.orders])
+    msg._signed = False
+    msg._msgbuf = bytearray(frame)
+    msg._payload = frame[6 : len(frame) - 2 - (_SIGNATURE_LEN if frame[2] & _IFLAG_SIGNED else 0)]
+    msg._crc = crc
+    msg._header = mavlink.MAVLink_header(msg_id, frame[2], frame[3], mlen, frame[4], frame[5], frame[6])
+    return msg
+
+
 class FrameDecoder:
     """Splits bytes into MAVLink 1/2 frames and decodes them, counting losses.
 
@@ -292,7 +345,9 @@ class FrameDecoder:
     def _decode(self, frame: bytes) -> Message | None:
         c = self.counters
         try:
-            msg = self._mav.decode(bytearray(frame))
+            msg = decode_plain(frame)
+            if msg is None:
+                msg = self._mav.decode(bytearray(frame))
         except mavlink.MAVError as err:
             if "CRC" in err.message:
                 c.bad_crc += 1

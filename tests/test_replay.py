@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -310,12 +311,15 @@ def test_public_logs_replayed_over_udp_to_a_live_gcs_are_counted(log):
 
     port = free_udp_port()
     speed = 30.0
+    # the replay reads the whole log before it sends (seconds for the largest on a slow
+    # machine): the GCS waits for it longer than the mission's 120 flight s (4 s here)
+    mission = replace(PAPER, gcs=replace(PAPER.gcs, connect_timeout=1800.0))
 
     async def both():
         stop = asyncio.Event()
         gcs = asyncio.create_task(
             run_live(
-                PAPER, links=[f"udpin:127.0.0.1:{port}"], speedup=speed, stop=stop, status=None
+                mission, links=[f"udpin:127.0.0.1:{port}"], speedup=speed, stop=stop, status=None
             )
         )
         await asyncio.sleep(0.3)
@@ -327,7 +331,8 @@ def test_public_logs_replayed_over_udp_to_a_live_gcs_are_counted(log):
     assert sum(stats.sent.values()) > 1000
     link = summary["links"][f"udpin:127.0.0.1:{port}"]
     leader = summary["vehicles"]["leader"]
-    assert link["packets"] > 1000 and leader["flavour"] in ("ardupilot", "other")
+    assert link["packets"] > 1000, link
+    assert leader["flavour"] in ("ardupilot", "other")
     name = log.name
     if "dronekit" in name:
         assert link["mavlink1"] == link["packets"]  # a MAVLink 1 vehicle
