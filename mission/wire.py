@@ -251,7 +251,9 @@ def decode_plain(frame: bytes) -> Message | None:
     msg._msgbuf = bytearray(frame)
     msg._payload = frame[6 : len(frame) - 2 - (_SIGNATURE_LEN if frame[2] & _IFLAG_SIGNED else 0)]
     msg._crc = crc
-    msg._header = mavlink.MAVLink_header(msg_id, frame[2], frame[3], mlen, frame[4], frame[5], frame[6])
+    msg._header = mavlink.MAVLink_header(
+        msg_id, frame[2], frame[3], mlen, frame[4], frame[5], frame[6]
+    )
     return msg
 
 
