@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from gcs.clock import ManualClock
+from gcs.manager import BROADCAST
 from gcs.recorder import Recorder
 from gcs.station import GroundStation
 from mission.model import DEFAULT_REFERENCE, Mission
@@ -57,8 +58,9 @@ def fly_offline(
 
     ``limit`` caps simulated seconds (default: the flight plus five minutes).
     ``on_frame(sim, station)`` is called after every 10 ms frame.
-    ``keep(t, sysid, frame)``, when given, decides whether a vehicle's frame
-    reaches the GCS (fault injection: a link that drops out).
+    ``keep(t, sysid, frame)``, when given, decides whether a vehicle's frame (its
+    telemetry, or its answer to a command) reaches the GCS (fault injection: a link
+    that drops out).
     ``stop_when(sim, station)`` returning True acts like Ctrl-C on a live GCS:
     it shuts down (every vehicle left holding) and stops when done.
     ``after`` s more are simulated once the GCS has stopped (nobody commanding).
@@ -85,13 +87,16 @@ def fly_offline(
         while pending:
             replies: list[tuple[int, bytes]] = []
             for sysid, frame in pending:
-                i = index.get(sysid)
-                if i is None:
-                    continue
-                answers, _ = sim.deliver(i, frame)
-                for answer in answers:
-                    for msg, raw in decoder.feed(answer):
-                        replies += station.receive(msg, raw, clock.t)
+                to = range(sim.n) if sysid == BROADCAST else [index.get(sysid)]
+                for i in to:
+                    if i is None:
+                        continue
+                    answers, _ = sim.deliver(i, frame)
+                    for answer in answers:
+                        if keep is not None and not keep(sim.t, sim.specs[i].sysid, answer):
+                            continue
+                        for msg, raw in decoder.feed(answer):
+                            replies += station.receive(msg, raw, clock.t)
             pending = replies
 
     stopping = False

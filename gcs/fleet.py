@@ -223,12 +223,14 @@ class Fleet:
         return True
 
     def _local_position(self, s: VehicleState, msg: Message, now: float) -> bool:
-        pos = np.array([msg.x, msg.y, msg.z])
-        vel = np.array([msg.vx, msg.vy, msg.vz])
-        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
+        x, y, z, vx, vy, vz = msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz
+        # scalar checks: this runs for every position of every vehicle (5000/s at 254)
+        if not all(map(math.isfinite, (x, y, z, vx, vy, vz))):
             return False
-        if np.abs(pos).max() > MAX_POSITION or np.linalg.norm(vel) > MAX_SPEED:
+        if max(abs(x), abs(y), abs(z)) > MAX_POSITION or math.hypot(vx, vy, vz) > MAX_SPEED:
             return False
+        pos = np.array([x, y, z])
+        vel = np.array([vx, vy, vz])
         boot = msg.time_boot_ms / 1000.0
         if s.boot_time is not None and boot < s.boot_time - REBOOT_JUMP:
             s.boot_time = s.clock_offset = None  # the vehicle rebooted

@@ -60,7 +60,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass, replace
 from enum import Enum
 
@@ -87,6 +87,19 @@ ARM_RETRY = 2.0
 STREAM_RETRY = 2.0
 #: Give up re-sending one command after this many tries (the step retries it later).
 COMMAND_TRIES = 5
+#: Each retry waits twice as long as the last, up to this, s (a busy vehicle or link is
+#: not flooded): a command is given up about 15 s after it was first sent.
+COMMAND_BACKOFF_MAX = 4.0
+#: At most this many commands wait for their ACKs at once, over the whole fleet: 254
+#: vehicles are brought up in waves, not with 1500 COMMAND_LONGs in one burst.
+COMMAND_WINDOW = 32
+#: Which commands get a place in the window first (by their label's first word).
+_URGENCY = {"takeoff": 0, "arm": 1, "mode": 2}
+#: Vehicles sent to ``BROADCAST`` (the HEARTBEAT): once on every link, to every peer.
+BROADCAST = 0
+#: With more vehicles than this, the live status counts them per state instead of a
+#: line each.
+STATUS_ROWS = 12
 #: A climb that has not reached this fraction of the takeoff altitude...
 CLIMB_DONE = 0.95
 #: ... within this many seconds is asked again.
@@ -143,10 +156,12 @@ class _Pending:
 
 class Commands:
     """COMMAND_LONGs in flight: one at a time per vehicle (ACKs carry only the command id),
-    re-sent every COMMAND_RETRY s until acknowledged, COMMAND_TRIES times at most."""
+    at most COMMAND_WINDOW over the fleet; re-sent until acknowledged, each retry after
+    twice the wait of the last (COMMAND_RETRY, 2, 4, 4 s), COMMAND_TRIES times at most."""
 
-    def __init__(self) -> None:
+    def __init__(self, window: int = COMMAND_WINDOW) -> None:
         self._queues: dict[int, deque[_Pending]] = {}
+        self.window = window
         #: Last result per (sysid, label): (MAV_RESULT, GCS time).
         self.results: dict[tuple[int, str], tuple[int, float]] = {}
 
@@ -159,6 +174,11 @@ class Commands:
     def busy(self, sysid: int, label: str | None = None) -> bool:
         q = self._queues.get(sysid, ())
         return any(label is None or p.label == label for p in q)
+
+    @property
+    def in_flight(self) -> int:
+        """Commands sent and not yet acknowledged (nor given up)."""
+        return sum(1 for q in self._queues.values() if q and q[0].sent_at is not None)
 
     def on_ack(self, sysid: int, msg: Message, now: float) -> str | None:
         q = self._queues.get(sysid)
@@ -175,11 +195,18 @@ class Commands:
 
     def tick(self, now: float) -> list[Outgoing]:
         out: list[Outgoing] = []
-        for sysid, q in self._queues.items():
-            if not q:
-                continue
+        free = self.window - self.in_flight
+        heads = [(sysid, q) for sysid, q in self._queues.items() if q]
+        # a place in the window goes first to what a vehicle must have now: an armed
+        # vehicle's takeoff before its auto-disarm, then arming and modes, then the rest
+        heads.sort(key=lambda h: _URGENCY.get(h[1][0].label.split(" ")[0], len(_URGENCY)))
+        for sysid, q in heads:
             head = q[0]
-            if head.sent_at is not None and now - head.sent_at < COMMAND_RETRY:
+            if head.sent_at is None:
+                if free <= 0:
+                    continue  # waits for a place in the window
+                free -= 1
+            elif now - head.sent_at < _backoff(head.tries):
                 continue
             if head.tries >= COMMAND_TRIES:
                 log.warning("%d: %s not acknowledged after %d tries", sysid, head.label, head.tries)
@@ -199,6 +226,11 @@ class Commands:
 
     def forget(self, sysid: int, label: str) -> None:
         self.results.pop((sysid, label), None)
+
+
+def _backoff(tries: int) -> float:
+    """How long a command sent ``tries`` times waits for its ACK before it is sent again, s."""
+    return min(COMMAND_RETRY * 2 ** (tries - 1), COMMAND_BACKOFF_MAX)
 
 
 def _airborne(s: VehicleState) -> bool:
@@ -674,9 +706,8 @@ class Manager:
         out: list[Outgoing] = []
         if now >= self._next_heartbeat:
             self._next_heartbeat = now + 1.0
-            out += [
-                (s.sysid, ap.heartbeat()) for s in self.fleet.vehicles.values() if s.heartbeat_at
-            ]
+            if any(s.heartbeat_at is not None for s in self.fleet.vehicles.values()):
+                out.append((BROADCAST, ap.heartbeat()))  # one per link, not one per vehicle
         setpoint_due = now >= self._next_setpoint
         if setpoint_due:
             self._next_setpoint = now + 1.0 / self.gcs.rate
@@ -890,6 +921,11 @@ class Manager:
             elif self.commands.result(s.sysid, "takeoff") == mavlink.MAV_RESULT_ACCEPTED:
                 self.commands.forget(s.sysid, "takeoff")
                 self._set_step(s, task, Step.CLIMB, now)
+            elif self._leaving_ground(s, task):
+                # its ACK was lost or late, and the next try refused: it is climbing
+                log.info("%s (%d) is climbing: its takeoff was taken", s.name, s.sysid)
+                self.commands.forget(s.sysid, "takeoff")
+                self._set_step(s, task, Step.CLIMB, now)
             elif now >= task.next_try and not self.commands.busy(s.sysid, "takeoff"):
                 task.next_try = now + COMMAND_RETRY
                 home_amsl = s.home.alt if s.home is not None else None
@@ -940,6 +976,15 @@ class Manager:
                 (s.sysid, ap.param_set(s.sysid, name, values[action], d.flavour))
             )
         return False
+
+    def _leaving_ground(self, s: VehicleState, task: _Task) -> bool:
+        """Armed and climbing out: a third of the takeoff altitude above where it was armed,
+        or telling so (EXTENDED_SYS_STATE taking off or in the air)."""
+        if s.landed_state in (mavlink.MAV_LANDED_STATE_TAKEOFF, mavlink.MAV_LANDED_STATE_IN_AIR):
+            return True
+        if s.local_pos is None or task.ground_z is None:
+            return False
+        return task.ground_z - float(s.local_pos[2]) > s.vehicle.takeoff_altitude / 3.0
 
     def _climbed(self, s: VehicleState, task: _Task) -> bool:
         if s.local_pos is None or task.ground_z is None:
@@ -1209,10 +1254,14 @@ class Manager:
 
     # ---- reporting ----------------------------------------------------------------------
     def status(self, now: float) -> list[str]:
-        """One line per vehicle: name, sysid, flavour, mode, armed, step, slot error."""
+        """The phase, then one line per vehicle (name, sysid, flavour, mode, armed, step,
+        slot error), or for more than STATUS_ROWS vehicles how many are in each state."""
         lines = [f"[{now:7.1f} s] {self.phase.value}" + self._progress(now)]
         errors = {f.sysid: e for f, e in zip(self.followers, self.last_errors, strict=True)}
-        for s in self.fleet.vehicles.values():
+        vehicles = list(self.fleet.vehicles.values())
+        if len(vehicles) > STATUS_ROWS:
+            return lines + self._counts(vehicles, errors, now)
+        for s in vehicles:
             d = self._dialect(s)
             mode = d.mode_name(s.custom_mode) if s.heartbeat_at is not None else "-"
             err = errors.get(s.sysid)
@@ -1224,6 +1273,30 @@ class Manager:
                 f"{err_txt}{fresh}"
             )
         return lines
+
+    def _counts(
+        self, vehicles: list[VehicleState], errors: dict[int, float], now: float
+    ) -> list[str]:
+        """Status lines for a large fleet: vehicles per step and per mode, how many are
+        armed, heard and fresh, commands in flight, and the three worst slot errors."""
+
+        def tally(values: list[str]) -> str:
+            return ", ".join(f"{k} {n}" for k, n in sorted(Counter(values).items()))
+
+        heard = [s for s in vehicles if s.heartbeat_at is not None]
+        modes = [self._dialect(s).mode_name(s.custom_mode) for s in heard]
+        stale = sum(not s.fresh(now, self.gcs.stale_timeout) for s in heard)
+        worst = sorted(
+            ((e, sysid) for sysid, e in errors.items() if math.isfinite(e)), reverse=True
+        )[:3]
+        names = {s.sysid: s.name for s in vehicles}
+        return [
+            f"  steps: {tally([self.tasks[s.sysid].step.value for s in vehicles])}",
+            f"  modes: {tally(modes) or '-'}",
+            f"  heard {len(heard)}/{len(vehicles)}, armed {sum(s.armed for s in vehicles)}, "
+            f"stale {stale}, commands in flight {self.commands.in_flight}",
+            "  worst: " + (", ".join(f"{names[k]} {e:.2f} m" for e, k in worst) or "-"),
+        ]
 
     def _progress(self, now: float) -> str:
         if self.phase != Phase.FORMATION:
@@ -1238,6 +1311,12 @@ class Manager:
         return {
             "phase": self.phase.value,
             "end_reason": self.end_reason,
+            # GCS seconds from its start to the formation phase: connect and bring-up
+            "bring_up": (
+                self.formation_start - self._start
+                if self.formation_start is not None and self._start is not None
+                else None
+            ),
             "formation": self.metrics.summary(),
             "lost": sorted(self.lost),
             "attached": sorted(self.attached),

@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import sys
+import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import TextIO
@@ -23,10 +24,11 @@ from gcs.clock import WallClock
 from gcs.console import Console
 from gcs.forward import Forwarder
 from gcs.link import Link, make_link
-from gcs.manager import Manager, OperatorError, Outgoing, Phase
+from gcs.manager import BROADCAST, Manager, OperatorError, Outgoing, Phase
 from gcs.recorder import CycleCsv, Recorder
 from gcs.web import WebView
 from mission.model import Mission
+from mission.timing import Histogram
 from mission.wire import FrameEncoder, Message, Signing, mavlink
 
 log = logging.getLogger("gcs.station")
@@ -56,6 +58,9 @@ class GroundStation:
         self.record_received = record_received
         names = {v.sysid: (v.name, v.role) for v in mission.vehicles}
         self.csv = CycleCsv(csv_path, names) if csv_path is not None else None
+        #: Wall time of each control cycle: from the leader's position received to every
+        #: follower's setpoint encoded (20 µs bins to 0.5 s).
+        self.cycle_times = Histogram(20e-6, 25_000)
 
     @property
     def done(self) -> bool:
@@ -63,12 +68,15 @@ class GroundStation:
 
     def receive(self, msg: Message, frame: bytes, now: float) -> list[tuple[int, bytes]]:
         """A frame heard at GCS time ``now``; returns (sysid, frame) to send."""
+        started = time.perf_counter()
         if self.recorder is not None and self.record_received:
             self.recorder.write(frame, now)
         cycles = self.manager.cycles
         out = self._encode(self.manager.on_message(msg, now), now)
-        if self.csv is not None and self.manager.cycles > cycles:
-            self.csv.write(self.manager.cycle)
+        if self.manager.cycles > cycles:
+            if self.csv is not None:
+                self.csv.write(self.manager.cycle)
+            self.cycle_times.add(time.perf_counter() - started)
         return out
 
     def tick(self, now: float) -> list[tuple[int, bytes]]:
@@ -162,6 +170,10 @@ async def run_live(
 
     def send(frames: list[tuple[int, bytes]]) -> None:
         for sysid, frame in frames:
+            if sysid == BROADCAST:  # once on every link a mission vehicle was heard on
+                for link in set(routes.values()):
+                    link.broadcast(frame)
+                continue
             link = routes.get(sysid)
             if link is not None:
                 link.send(sysid, frame)
@@ -237,6 +249,7 @@ async def run_live(
             view.close()
         core.close()
     summary = core.manager.summary()
+    summary["cycle"] = core.cycle_times.as_dict()
     summary["links"] = {link.name: link.stats.as_dict() for link in opened}
     if signing is not None:
         summary["signing"] = {

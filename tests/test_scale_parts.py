@@ -198,9 +198,9 @@ def test_the_lateness_histogram():
     assert lag.quantile(0.99) == 0.0
     for late in [0.0] * 98 + [0.0105, 0.2]:
         lag.add(late)
-    assert lag.frames == 100 and lag.max == 0.2
+    assert lag.count == 100 and lag.max == 0.2
     assert lag.quantile(0.5) == pytest.approx(0.001)
     assert lag.quantile(0.99) == pytest.approx(0.011)
     assert "max 200 ms" in lag.describe()
     lag.add(99.0)  # past the last bin: counted there, the max exact
-    assert lag.max == 99.0 and lag.frames == 101
+    assert lag.max == 99.0 and lag.count == 101

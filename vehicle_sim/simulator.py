@@ -26,6 +26,7 @@ import numpy as np
 from mission.connection import Connection
 from mission.geo import Geodetic
 from mission.model import Environment
+from mission.timing import Histogram
 from mission.wire import Signing
 from vehicle_sim.autopilot import FLAVOURS, Autopilot, Options
 from vehicle_sim.endpoint import Endpoint, VehicleSocket
@@ -53,39 +54,17 @@ class VehicleSpec:
     connection: Connection | None = None
 
 
-class LagMeter:
-    """How late each live frame ran, wall seconds after its due time, in a fixed
-    histogram (1 ms bins to 10 s): bounded memory however long the flight."""
-
-    BIN = 0.001
-    BINS = 10_000
+class LagMeter(Histogram):
+    """How late each live frame ran, wall seconds after its due time (1 ms bins to 10 s)."""
 
     def __init__(self) -> None:
-        self.counts = np.zeros(self.BINS + 1, dtype=np.int64)
-        self.max = 0.0
-
-    def add(self, late: float) -> None:
-        late = max(late, 0.0)
-        self.max = max(self.max, late)
-        self.counts[min(int(late / self.BIN), self.BINS)] += 1
-
-    @property
-    def frames(self) -> int:
-        return int(self.counts.sum())
-
-    def quantile(self, q: float) -> float:
-        """The ``q`` quantile of the lateness, s (to the bin above; 0 with no frame)."""
-        n = self.frames
-        if not n:
-            return 0.0
-        i = int(np.searchsorted(np.cumsum(self.counts), q * n))
-        return min((i + 1) * self.BIN, self.max)
+        super().__init__(0.001, 10_000)
 
     def describe(self) -> str:
         return (
             f"behind real time p50 {self.quantile(0.5) * 1e3:.0f} ms, "
             f"p99 {self.quantile(0.99) * 1e3:.0f} ms, max {self.max * 1e3:.0f} ms "
-            f"over {self.frames} frames"
+            f"over {self.count} frames"
         )
 
 
