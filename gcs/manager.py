@@ -90,8 +90,8 @@ COMMAND_TRIES = 5
 #: Each retry waits twice as long as the last, up to this, s (a busy vehicle or link is
 #: not flooded): a command is given up about 15 s after it was first sent.
 COMMAND_BACKOFF_MAX = 4.0
-#: At most this many commands wait for their ACKs at once, over the whole fleet: 254
-#: vehicles are brought up in waves, not with 1500 COMMAND_LONGs in one burst.
+#: At most this many commands (mode changes aside) wait for their ACKs at once, over the
+#: whole fleet: 254 vehicles are brought up in waves, not with 1500 COMMAND_LONGs at once.
 COMMAND_WINDOW = 32
 #: Which commands get a place in the window first (by their label's first word).
 _URGENCY = {"takeoff": 0, "arm": 1, "mode": 2}
@@ -156,8 +156,10 @@ class _Pending:
 
 class Commands:
     """COMMAND_LONGs in flight: one at a time per vehicle (ACKs carry only the command id),
-    at most COMMAND_WINDOW over the fleet; re-sent until acknowledged, each retry after
-    twice the wait of the last (COMMAND_RETRY, 2, 4, 4 s), COMMAND_TRIES times at most."""
+    at most COMMAND_WINDOW over the fleet besides mode changes (which never wait: a hold or
+    a land must not queue behind stream requests); re-sent until acknowledged, each retry
+    after twice the wait of the last (COMMAND_RETRY, 2, 4, 4 s), COMMAND_TRIES times at
+    most."""
 
     def __init__(self, window: int = COMMAND_WINDOW) -> None:
         self._queues: dict[int, deque[_Pending]] = {}
@@ -203,9 +205,11 @@ class Commands:
         for sysid, q in heads:
             head = q[0]
             if head.sent_at is None:
-                if free <= 0:
-                    continue  # waits for a place in the window
-                free -= 1
+                # a mode change (hold, land, guided) never waits: the others take turns
+                if not head.label.startswith("mode "):
+                    if free <= 0:
+                        continue  # waits for a place in the window
+                    free -= 1
             elif now - head.sent_at < _backoff(head.tries):
                 continue
             if head.tries >= COMMAND_TRIES:

@@ -29,6 +29,8 @@ from scipy.spatial import cKDTree
 FORM_TOLERANCE = 0.3
 #: ... and formed once every follower has stayed in its slot this long, s.
 FORM_HOLD = 3.0
+#: Up to this many vehicles, the closest pair is found among every pair; above, by a tree.
+FEW = 48
 
 
 class _Errors:
@@ -217,13 +219,20 @@ class FlightMetrics:
 
 def min_separation(positions: np.ndarray) -> tuple[float, tuple[int, int]]:
     """Smallest distance between two known positions (rows with NaN are skipped), m, and
-    the pair (the lower row first). Each vehicle's nearest neighbour from a k-d tree:
-    O(N log N), not the O(N²) of every pair."""
+    the pair (the lower row first). Above FEW vehicles, each one's nearest neighbour from a
+    k-d tree: O(N log N), not the O(N²) of every pair."""
     p = np.asarray(positions, dtype=float)
     known = np.flatnonzero(np.all(np.isfinite(p), axis=1))
     if len(known) < 2:
         return math.nan, (-1, -1)
     q = p[known]
+    if len(q) <= FEW:  # every pair at once, cheaper than a tree for a few
+        gap = q[:, None, :] - q[None, :, :]
+        d2 = np.einsum("ijk,ijk->ij", gap, gap)
+        np.fill_diagonal(d2, math.inf)
+        a, b = np.unravel_index(int(np.argmin(d2)), d2.shape)
+        i, j = sorted((int(known[a]), int(known[b])))
+        return float(np.linalg.norm(p[i] - p[j])), (i, j)
     dist, idx = cKDTree(q).query(q, k=2)
     # the first neighbour is the point itself, unless another one sits exactly on it
     other = np.where(idx[:, 0] == np.arange(len(q)), idx[:, 1], idx[:, 0])

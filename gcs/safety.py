@@ -49,6 +49,9 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment, linprog
 from scipy.spatial import cKDTree
 
+#: Above this many vehicles (or pairs) a k-d tree finds the pairs and the exact closest
+#: approach screens them; below, the plain ways are cheaper.
+MANY = 48
 #: A command that lost more than this fraction of its speed is blocked ...
 BLOCKED = 0.5
 #: ... and is offered this fraction of the loss again, to its right.
@@ -124,9 +127,11 @@ def filter_commands(
         (vel[i, :2], now_for[i], vel[js, :2], now_for[js]),
         (intent[i], then_for[i], intent[js], then_for[js]),
     ):
-        # the exact closest approach bounds the sampled one from below: only the pairs
-        # it puts inside the separation are sampled
-        maybe = ~course & (_closest_exact(rel, mine, my_time, theirs, their_time, h) < d_s)
+        maybe = ~course
+        if len(ks) > MANY:
+            # the exact closest approach bounds the sampled one from below: only the pairs
+            # it puts inside the separation are sampled
+            maybe &= _closest_exact(rel, mine, my_time, theirs, their_time, h) < d_s
         course[maybe] = (
             _closest(rel[maybe], mine[maybe], my_time[maybe], theirs[maybe], their_time[maybe], h)
             < d_s
@@ -169,7 +174,12 @@ def _neighbours(
     mine = np.flatnonzero(filtered)
     if not len(mine) or len(others) < 2:
         return empty, empty, np.zeros(0), np.zeros((0, 2))
-    pairs = others[cKDTree(pos[others, :2]).query_pairs(limits.reach, output_type="ndarray")]
+    if len(others) > MANY:
+        near = cKDTree(pos[others, :2]).query_pairs(limits.reach, output_type="ndarray")
+    else:  # a few: every pair at once is cheaper than a tree
+        gap = pos[others, None, :2] - pos[None, others, :2]
+        near = np.argwhere(np.triu(np.hypot(gap[..., 0], gap[..., 1]) <= limits.reach, 1))
+    pairs = others[near]
     a, b = np.concatenate([pairs, pairs[:, ::-1]]).T  # both ways round
     k_of = np.full(len(pos), -1)
     k_of[rows[mine]] = mine

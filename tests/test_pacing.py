@@ -58,6 +58,8 @@ def test_no_more_than_the_window_waits_for_acks_at_once():
     for sysid, _ in first[:10]:
         c.on_ack(sysid, _ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM), 0.2)
     assert len(c.tick(0.3)) == 10  # a place for each answered one
+    c.submit(200, ap.ARDUCOPTER.set_mode(200, 5), "mode LOITER")
+    assert [s for s, _ in c.tick(0.4)] == [200]  # a mode change (a hold) never waits
 
 
 def test_retries_back_off_and_are_given_up():

@@ -204,3 +204,16 @@ def test_the_lateness_histogram():
     assert "max 200 ms" in lag.describe()
     lag.add(99.0)  # past the last bin: counted there, the max exact
     assert lag.max == 99.0 and lag.count == 101
+
+
+def test_the_gust_field_made_before_a_live_clock_starts_is_the_same_field():
+    from mission.model import Environment, Wind
+    from vehicle_sim.environment import atmosphere
+
+    env = Environment(wind=Wind(speed=3.0, direction=math.radians(270.0), gusts=0.6), seed=4)
+    pos = np.random.default_rng(0).normal(0.0, 5.0, (5, 3))
+    plain, prepared = atmosphere(env, 5, 0.01), atmosphere(env, 5, 0.01)
+    prepared.prepare(pos)  # the first minute of the frozen field, made now
+    assert len(prepared.series.samples) > 1000
+    for _ in range(300):
+        assert np.array_equal(plain.sample(pos), prepared.sample(pos))

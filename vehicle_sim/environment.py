@@ -149,6 +149,14 @@ class Air:
         self.dt = dt
         self.t = 0.0
 
+    def prepare(self, pos: np.ndarray | None = None) -> None:
+        """Generate now what the next frame's ``sample(pos)`` needs of the frozen field (its
+        first call makes HISTORY s of it: half a second of work on a slow machine), with
+        the same draws, so a live run's clock can start after it."""
+        if self.turbulent and self.series is not None:
+            downwind = np.zeros(self.n) if pos is None else np.asarray(pos) @ self.along
+            self.series.at(self.t + self.dt - downwind / self.carry)
+
     def sample(self, pos: np.ndarray | None = None) -> np.ndarray:
         """The wind at every vehicle for the next frame, world NED m/s, (N, 3); ``pos``
         (N, 3) world NED m, where they are (the frozen field needs it; default: the

@@ -229,14 +229,16 @@ class Simulator:
             # compile the physics kernel now, not in the first frame: the clock must
             # not start with a catch-up burst of speedup x the compile time
             self.vehicles.step(0)
+            if self.air is not None:
+                self.air.prepare(self.vehicles.pos)  # and the gusts' first minute
             if on_open is not None:
                 on_open(sockets)
             wall0 = time.monotonic() - self.t / speedup
             while not stop.is_set():
+                if duration is not None and self.t >= duration - 1e-9:
+                    break  # simulated so far (a late simulator still flies all of it)
                 wall = time.monotonic() - wall0
                 now = wall * speedup
-                if duration is not None and now >= duration:
-                    break
                 due = (self._frames + 1) * FRAME_DT
                 if due <= now + 1e-9:
                     # one frame at a time, the sockets read between frames: a simulator
