@@ -68,8 +68,12 @@ def test_the_operator_moves_a_claimed_sysid_and_nothing_else_does() -> None:
     )  # fmt: skip
     first, second = peer(), peer()
     a, b = first.getsockname()[1], second.getsockname()[1]
+    started = []
     try:
-        time.sleep(1.0)  # the GCS binds its port
+        for line in proc.stderr:  # the GCS binds its port (2.4 s of imports on a slow day)
+            started.append(line)
+            if "listening on" in line:
+                break
         assert "HEARTBEAT" in heard_from_gcs(first, 2.0, gcs_addr)
         # the claimant talks; the first goes quiet for 3 s: nothing comes its way
         assert heard_from_gcs(second, 3.0, gcs_addr) == []
@@ -81,6 +85,7 @@ def test_the_operator_moves_a_claimed_sysid_and_nothing_else_does() -> None:
         proc.stdin.write("stop\n")
         proc.stdin.flush()
         _, err = proc.communicate(timeout=20)
+        err = "".join(started) + err
     finally:
         proc.kill()
         first.close()
