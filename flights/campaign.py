@@ -356,7 +356,7 @@ def _report(campaign: Campaign, rows: list[dict], path: Path) -> Path:
         "|---|---|---|---|",
     ]
     for name in NUMERIC:
-        values = sorted(r[name] for r in rows if isinstance(r.get(name), (int, float)))
+        values = sorted(r[name] for r in rows if _number(r.get(name)))
         if values:
             lines.append(
                 f"| {name} | {values[0]:.3f} | {values[len(values) // 2]:.3f} | {values[-1]:.3f} |"
@@ -395,9 +395,9 @@ def _plots(campaign: Campaign, rows: list[dict], out: Path) -> list[Path]:
         print("campaign: no matplotlib: results.csv and report.md only", file=sys.stderr)
         return []
     written = []
-    figures = [n for n in NUMERIC if any(isinstance(r.get(n), (int, float)) for r in rows)]
+    figures = [n for n in NUMERIC if any(_number(r.get(n)) for r in rows)]
     for name in figures:
-        values = [r[name] for r in rows if isinstance(r.get(name), (int, float))]
+        values = [r[name] for r in rows if _number(r.get(name))]
         fig, ax = plt.subplots(figsize=(5, 3.5))
         ax.hist(values, bins=min(30, max(5, len(values) // 3)))
         ax.set(xlabel=name, ylabel="flights", title=f"{campaign.name}: {name}")
