@@ -23,6 +23,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import pytest
+from pace import SLOWNESS, live, stretch
 
 from mission.model import DEFAULT_REFERENCE
 from mission.wire import FrameDecoder, FrameEncoder, Message, mavlink
@@ -36,6 +37,29 @@ GCS_COMPID = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190
 NAN = math.nan
 
 Record = tuple[float, int, Message]
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_configure(config: pytest.Config) -> None:
+    """Every test's timeout (``--timeout`` and ``timeout`` marks alike) is written for
+    the reference machine; here it is SLOWNESS times as long (tests/pace.py)."""
+    if config.option.timeout:
+        config.option.timeout = float(config.option.timeout) * SLOWNESS
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        mark = item.get_closest_marker("timeout")
+        if mark is not None and mark.args:
+            item.add_marker(pytest.mark.timeout(float(mark.args[0]) * SLOWNESS), append=False)
+
+
+def pytest_report_header() -> str:
+    return (
+        f"live flights: this machine runs Python {SLOWNESS:.2f}x slower than the reference "
+        f"(tests/pace.py), so a test written for 8x flies at {live(8):g}x and for 4x at "
+        f"{live(4):g}x, its wall-clock guards {SLOWNESS:.2f}x as long"
+    )
 Addr = tuple[str, int]
 
 
@@ -185,7 +209,7 @@ class GcsProcess:
 
     ``port`` is the port it bound (the OS's choice, so no other socket can hold it);
     ``lines`` what it logged up to then. Raises AssertionError with its log if it
-    exits first.
+    exits first. Timeouts here are wall seconds on the reference machine (tests/pace.py).
     """
 
     def __init__(self, mission: Path | str, *args: str, timeout: float = 60.0) -> None:
@@ -197,7 +221,7 @@ class GcsProcess:
             stderr=subprocess.PIPE, text=True, preexec_fn=die_with_parent,
         )  # fmt: skip
         self.lines: list[str] = []
-        deadline = time.monotonic() + timeout
+        deadline = time.monotonic() + stretch(timeout)
         assert self.proc.stderr is not None
         for line in self.proc.stderr:
             self.lines.append(line)
@@ -216,7 +240,7 @@ class GcsProcess:
         for line in self.lines:
             if m := re.search(pattern, line):
                 return m
-        end = time.monotonic() + timeout
+        end = time.monotonic() + stretch(timeout)
         assert self.proc.stderr is not None
         for line in iter(self.proc.stderr.readline, ""):
             self.lines.append(line)
@@ -246,7 +270,7 @@ class SimProcess:
         self.sockets: dict[int, tuple[str, Addr]] = {}
         self.output: list[str] = []
         self._buffer = b""
-        end = time.monotonic() + 30.0
+        end = time.monotonic() + stretch(30.0)
         try:
             while len(self.sockets) < count:
                 line = self._line(end - time.monotonic())
@@ -287,7 +311,7 @@ class SimProcess:
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
         try:
-            out, err = self.proc.communicate(timeout=timeout)
+            out, err = self.proc.communicate(timeout=stretch(timeout))
         except subprocess.TimeoutExpired:
             self.proc.kill()
             out, err = self.proc.communicate()

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from pace import live, stretch
 
 from flights.fleets import StackNotFound, find_arducopter, find_px4
 from flights.tlog_figures import figures
@@ -92,10 +93,14 @@ def fly(
 ) -> Flight:
     """Fly ``mission`` on ``kind`` vehicles; every file of the flight goes in ``folder``.
 
+    ``speedup`` and ``timeout`` (wall s) are as written for the reference machine: the
+    flight runs at ``pace.live(speedup)``, guarded by ``pace.stretch(timeout)``.
+
     A PX4 flight that failed because one instance's own simulated sensors stopped (the
     GCS gives up its bring-up after ``gcs.prepare_timeout``) is flown once more, with a
     warning naming the instance: that is PX4 SIH's fault, not the GCS's.
     """
+    speedup, timeout = live(speedup), stretch(timeout)
     flight = _fly(folder, kind, mission, speedup, *extra, timeout=timeout)
     fault = sih_sensor_fault(folder) if kind == "px4-sih" and flight.status != 0 else None
     if fault is None:
@@ -120,7 +125,8 @@ def _fly(
 
 def demo(runs: Path, kind: str, speedup: float, *extra: str, timeout: float = 360.0) -> Flight:
     """``scripts/demo --vehicles KIND`` (python -m flights.demo): the paper's flight and its
-    run folder under ``runs``."""
+    run folder under ``runs`` (``speedup`` and ``timeout`` as in :func:`fly`)."""
+    speedup, timeout = live(speedup), stretch(timeout)
     proc = subprocess.run(
         [sys.executable, "-m", "flights.demo", "--vehicles", kind, "--speedup", f"{speedup:g}",
          "--runs", str(runs), *extra],
@@ -299,7 +305,7 @@ def _restart_gcs(mission: Path, links: list[str], speedup: float, duration: floa
     summary, tlog = workdir / "restart-summary.json", workdir / "restart.tlog"
     args = gcs_command(mission, links, speedup, "--duration", f"{duration:g}",
                        "--summary", str(summary), "--tlog", str(tlog))  # fmt: skip
-    proc = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=240)
+    proc = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=stretch(240))
     heights: dict[str, list[float]] = {}
     log = mavutil.mavlink_connection(str(tlog))
     while (msg := log.recv_match(type="LOCAL_POSITION_NED")) is not None:
@@ -365,8 +371,9 @@ def run_gcs_dies(
 
 def _in_own_process(name: str, kind: str, mission: Path, speedup: float, workdir: Path,
                     **kw) -> dict:  # fmt: skip
-    """``stacks.NAME(kind, mission, speedup, workdir, **kw)`` run by ``python -c`` (it may
-    enter a private network namespace, which is for good); returns its JSON result."""
+    """``stacks.NAME(kind, mission, pace.live(speedup), workdir, **kw)`` run by ``python -c``
+    (it may enter a private network namespace, which is for good); returns its JSON result."""
+    speedup = live(speedup)
     here = str(Path(__file__).parent)
     extra = "".join(f", {k}={v!r}" for k, v in kw.items())
     code = (
@@ -376,7 +383,7 @@ def _in_own_process(name: str, kind: str, mission: Path, speedup: float, workdir
         f"Path({str(workdir)!r}){extra})))"
     )
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
-                          text=True, timeout=400)  # fmt: skip
+                          text=True, timeout=stretch(400))  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -411,7 +418,7 @@ def follower_reboots(kind: str, mission: Path, speedup: float, workdir: Path) ->
 
         reader = threading.Thread(target=read, daemon=True)
         reader.start()
-        formed.wait(timeout=240)
+        formed.wait(timeout=stretch(240))
         time.sleep(6.0 / speedup)
         # from this (long-lived) thread: a child's parent-death signal follows its thread
         fleet.power_cycle(1)
@@ -422,8 +429,8 @@ def follower_reboots(kind: str, mission: Path, speedup: float, workdir: Path) ->
                 gcs.stdin.write("move 2\n")
                 gcs.stdin.flush()
             time.sleep(0.05)
-        reader.join(timeout=10)
-        gcs.wait(timeout=240)
+        reader.join(timeout=stretch(10))
+        gcs.wait(timeout=stretch(240))
         return {
             "status": gcs.returncode,
             "summary": json.loads(summary.read_text()) if summary.exists() else None,

@@ -17,13 +17,14 @@ from pathlib import Path
 
 from conftest import GcsProcess, start_sim
 from impairment import Impairment, Relay
+from pace import live, stretch
 
 from flights.tlog_figures import figures
 from mission.loader import load_mission
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "mission" / "paper_table3.yaml"
-SPEEDUP = 5.0
+SPEEDUP = live(5.0)
 DURATION = 30.0  # flight s of the formation phase
 STRAIGHT = ("uniform", "accelerate forward")
 
@@ -48,12 +49,12 @@ def fly_through(relay_args: dict, tmp_path: Path, during=None) -> tuple[dict, di
                 if during is not None:
                     during(relay, time.monotonic())
                 break
-        rest = gcs.communicate(timeout=120)[1]
+        rest = gcs.communicate(timeout=stretch(120))[1]
     finally:
         relay.stop.set()
         gcs.kill()
         sim.terminate()
-        sim.communicate(timeout=10)
+        sim.communicate(timeout=stretch(10))
     log = "".join(lines) + rest
     assert gcs.returncode in (0, 1), log[-3000:]
     assert summary.exists(), f"the GCS exited {gcs.returncode} without a summary:\n{log[-3000:]}"

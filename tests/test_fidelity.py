@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from pace import live
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
@@ -26,7 +27,7 @@ KNOWN = {
     "px4": {"stop_distance", "arm_before_ready", "default_streams"},
     "ardupilot": set(),
 }
-SPEEDUP = 8.0
+SPEEDUP = live(8.0)
 
 
 @pytest.fixture(scope="module", params=["ardupilot", "px4"])

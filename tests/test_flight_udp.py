@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 from conftest import assert_paper_figures
+from pace import live, stretch
 
 from flights.run import fly_offline
 from flights.tlog_figures import figures
@@ -22,15 +23,15 @@ from mission.loader import load_mission
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = str(ROOT / "mission" / "paper_table3.yaml")
-SPEEDUP = 8
+SPEEDUP = live(8)
 
 
-def fly(tmp_path, *args, timeout=120):
+def fly(tmp_path, *args, timeout=120.0):
     summary = tmp_path / "summary.json"
     proc = subprocess.run(
-        [sys.executable, "-m", "flights.fly", PAPER, "--speedup", str(SPEEDUP), "--quiet",
+        [sys.executable, "-m", "flights.fly", PAPER, "--speedup", f"{SPEEDUP:g}", "--quiet",
          "--summary", str(summary), *args],
-        cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+        cwd=ROOT, capture_output=True, text=True, timeout=stretch(timeout),
     )  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return json.loads(summary.read_text()), proc
@@ -132,16 +133,17 @@ def wait_for(predicate, timeout):
 )
 def test_fly_tears_down_both_processes(sig):
     proc = subprocess.Popen(
-        [sys.executable, "-m", "flights.fly", PAPER, "--speedup", "4", "--quiet"],
+        [sys.executable, "-m", "flights.fly", PAPER, "--speedup", f"{live(4):g}", "--quiet"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
-    assert wait_for(lambda: len(children(proc.pid)) == 2, 20)
+    assert wait_for(lambda: len(children(proc.pid)) == 2, stretch(20))
     kids = children(proc.pid)
-    time.sleep(4.0)  # into the formation phase (about 12 s of flight at 4x)
+    for line in proc.stdout:  # into the formation phase
+        if "phase formation" in line:
+            break
     proc.send_signal(sig)
-    proc.wait(timeout=30)
+    out, _ = proc.communicate(timeout=stretch(30))
     if sig != signal.SIGKILL:
-        out = proc.stdout.read()
         assert "phase end: shutdown: every vehicle holds" in out  # the GCS stopped first
         assert proc.returncode in (0, 1)
-    assert wait_for(lambda: not any(alive(k) for k in kids), 15), "orphan processes left"
+    assert wait_for(lambda: not any(alive(k) for k in kids), stretch(15)), "orphans left"

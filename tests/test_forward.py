@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import PYTHON, GcsProcess, start_sim
+from pace import live, stretch
 from pymavlink import mavutil
 
 from gcs.forward import Forwarder
@@ -25,7 +26,7 @@ from mission.wire import FrameDecoder, FrameEncoder, mavlink
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "mission" / "paper_table3.yaml"
 PAIR = ROOT / "mission" / "pair_straight.yaml"
-SPEEDUP = 5.0
+SPEEDUP = live(5.0)
 QGC = 255  # a peer's sysid: QGroundControl's and MAVProxy's default, also our GCS's
 
 
@@ -129,7 +130,7 @@ class Listener:
     def param(self, sysid: int, name: str, timeout: float = 5.0) -> float:
         """Ask ``sysid`` for a parameter (through the forward) and wait for its answer."""
         before = len(self.params)
-        end = time.monotonic() + timeout
+        end = time.monotonic() + stretch(timeout)
         while time.monotonic() < end:
             self.conn.mav.param_request_read_send(sysid, 1, name.encode(), -1)
             time.sleep(0.3)
@@ -163,7 +164,7 @@ def test_mavproxy_and_a_pymavlink_listener_watch_the_formation_read_only(tmp_pat
                     "--speedup", f"{SPEEDUP:g}", "--estimate-delay", "2")  # fmt: skip
     child = pexpect.spawn(
         PYTHON, [str(MAVPROXY), f"--master=tcp:127.0.0.1:{tcp}", "--no-state"],
-        cwd=tmp_path, encoding="utf-8", timeout=30, echo=False, dimensions=(50, 200),
+        cwd=tmp_path, encoding="utf-8", timeout=stretch(30), echo=False, dimensions=(50, 200),
     )  # fmt: skip
     child.logfile_read = (tmp_path / "mavproxy.txt").open("w")
     try:
@@ -180,17 +181,17 @@ def test_mavproxy_and_a_pymavlink_listener_watch_the_formation_read_only(tmp_pat
         assert listener.param(3, "LAND_SPEED") == land_speed  # the set was dropped
         child.sendline("status LOCAL_POSITION_NED")
         child.expect(r"LOCAL_POSITION_NED {[^}]*\bx : (-?[\d.e+-]+)")
-        _, err = gcs.proc.communicate(timeout=90)
+        _, err = gcs.proc.communicate(timeout=stretch(90))
         gcs.lines.append(err)
         child.sendintr()
-        child.expect(pexpect.EOF, timeout=10)
+        child.expect(pexpect.EOF, timeout=stretch(10))
     finally:
         child.logfile_read.close()
         if child.isalive():
             child.terminate(force=True)
         gcs.proc.kill()
         sim.terminate()
-        sim.communicate(timeout=10)
+        sim.communicate(timeout=stretch(10))
         listener.close()
     log = "".join(gcs.lines)
     assert gcs.proc.returncode == 0, log[-3000:]
@@ -227,9 +228,9 @@ def test_forward_commands_lets_a_peer_set_a_parameter(tmp_path):
                                          mavlink.MAV_PARAM_TYPE_INT16)  # fmt: skip
         time.sleep(0.5)
         assert listener.param(2, "LAND_SPEED") == before + 10
-        gcs.proc.communicate(timeout=60)
+        gcs.proc.communicate(timeout=stretch(60))
     finally:
         gcs.proc.kill()
         sim.terminate()
-        sim.communicate(timeout=10)
+        sim.communicate(timeout=stretch(10))
         listener.close()

@@ -6,7 +6,8 @@ started by ``python -m flights.fly --vehicles ...`` as a user would. Every figur
 is recomputed from the tlog's LOCAL_POSITION_NED and GPS_GLOBAL_ORIGIN
 (flights/tlog_figures.py), independently of the GCS's own metrics, which are
 checked against them. Times are flight seconds; ArduCopter flies at 4x, PX4 at
-2x (as fast as its lockstep holds beside the GCS on two cores).
+2x (as fast as its lockstep holds beside the GCS on two cores), or as much slower as
+this machine is slower than the reference one (tests/pace.py).
 
 PX4 SIH's figures are bounded by its own estimator: a vehicle holding a position
 with PX4's controller wanders 0.3 m (EKF, one sigma per axis), five of them
@@ -27,6 +28,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from pace import live, stretch
 from stacks import (
     FOLLOW_PROFILE,
     PAPER,
@@ -144,6 +146,7 @@ def test_px4_sih_flies_the_paper_formation(tmp_path, ramp):
     f = flight.figures
     assert flight.summary["phase"] == "done" and flight.summary["lost"] == [], flight.output
     moving = [p for p in f["phases"] if p["start"] >= 10.0 and p["end"] <= 54.5]
+    assert moving and all(p["rms_all"] is not None for p in moving), (moving, flight.output)
     # SIH's estimator floor (README): a phase's RMS measured 0.20-0.75 m, its peak up to
     # 1.68 m (the leader's and followers' estimates wandering by a metre for seconds),
     # over the flights recorded
@@ -317,17 +320,17 @@ def test_a_real_fleet_is_torn_down_with_nothing_left_running(kind, binary, sig):
     """Ctrl-C stops the GCS first (it leaves every vehicle holding), then every instance;
     a killed launcher takes them with it (parent-death signal)."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "flights.fly", str(PAIR), "--vehicles", kind, "--speedup", "2",
-         "--quiet"],
+        [sys.executable, "-m", "flights.fly", str(PAIR), "--vehicles", kind,
+         "--speedup", f"{live(2):g}", "--quiet"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
-    assert wait_for(lambda: len(children(proc.pid)) == 3, 30), "two instances and the GCS"
+    assert wait_for(lambda: len(children(proc.pid)) == 3, stretch(30)), "two instances, GCS"
     kids = children(proc.pid)
     names = [Path(f"/proc/{k}/comm").read_text().strip() for k in kids]
     assert names.count(binary) == 2, names
     proc.send_signal(sig)
-    proc.wait(timeout=60)
-    assert wait_for(lambda: not any(alive(k) for k in kids), 20), "instances left running"
+    proc.wait(timeout=stretch(60))
+    assert wait_for(lambda: not any(alive(k) for k in kids), stretch(20)), "instances left"
 
 
 @needs_arducopter
@@ -341,7 +344,7 @@ def test_arducopter_sitl_flies_signed_and_a_forged_leader_moves_nothing(tmp_path
     logs, summary = tmp_path / "logs", tmp_path / "summary.json"
     proc = subprocess.Popen(
         [sys.executable, "-m", "flights.fly", str(PAIR), "--vehicles", "arducopter-sitl",
-         "--speedup", "4", "--network", "host", "--signing-key", str(key), "--quiet",
+         "--speedup", f"{live(4):g}", "--network", "host", "--signing-key", str(key), "--quiet",
          "--summary", str(summary), "--logs", str(logs), "--duration", "30"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
@@ -357,7 +360,7 @@ def test_arducopter_sitl_flies_signed_and_a_forged_leader_moves_nothing(tmp_path
                     forger.sendto(enc.encode(far), ("127.0.0.1", port))
                     forged += 1
                 time.sleep(0.05)
-        _, err = proc.communicate(timeout=30)
+        _, err = proc.communicate(timeout=stretch(30))
     finally:
         proc.kill()
     assert proc.returncode == 0, err[-3000:]
@@ -373,7 +376,7 @@ def test_arducopter_sitl_flies_signed_and_a_forged_leader_moves_nothing(tmp_path
 
 def wait_for_gcs_port(log: Path, proc: subprocess.Popen, timeout: float = 180.0) -> int:
     """The UDP port the GCS of a ``flights.fly`` run listens on, from its log."""
-    end = time.monotonic() + timeout
+    end = time.monotonic() + stretch(timeout)
     while time.monotonic() < end and proc.poll() is None:
         if log.exists():
             m = re.search(r"listening on udpin:127\.0\.0\.1:(\d+)", log.read_text())

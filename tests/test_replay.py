@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SHARED_TLOGS, needs_tlogs
+from pace import live
 from pymavlink import mavutil
 
 from gcs.recorder import Recorder
@@ -310,7 +311,7 @@ def test_public_logs_replayed_over_udp_to_a_live_gcs_are_counted(log):
     from gcs.station import run_live
 
     port = free_udp_port()
-    speed = 30.0
+    speed = live(30.0)
     # the replay reads the whole log before it sends (seconds for the largest on a slow
     # machine): the GCS waits for it longer than the mission's 120 flight s (4 s here)
     mission = replace(PAPER, gcs=replace(PAPER.gcs, connect_timeout=1800.0))

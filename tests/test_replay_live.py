@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SHARED_TLOGS, needs_tlogs
+from pace import live, stretch
 
 from flights.fleets import die_with_parent, free_udp_port
 from flights.run import fly_offline
@@ -27,7 +28,7 @@ from mission.wire import FrameDecoder
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "mission" / "paper_table3.yaml"
 REAL = (SHARED_TLOGS or Path("/nonexistent")) / "arducopter-real-flight_dronekit.tlog"
-SPEEDUP = 10
+SPEEDUP = live(10)
 
 
 def start(*args, log=None, stdout=subprocess.DEVNULL):
@@ -58,12 +59,12 @@ def fly_on_replayed_leader(
     leader = start("-m", "gcs.replay", str(tlog), "--to", f"udpout:127.0.0.1:{port}",
                    "--speed", k, "--sysids", "1", *replay_args)  # fmt: skip
     try:
-        assert gcs.wait(180) == 0, (tmp_path / "gcs.log").read_text()[-3000:]
+        assert gcs.wait(stretch(180)) == 0, (tmp_path / "gcs.log").read_text()[-3000:]
     finally:
         for proc in (gcs, followers, leader):
             if proc.poll() is None:
                 proc.terminate()
-                proc.wait(10)
+                proc.wait(stretch(10))
     return json.loads((tmp_path / "summary.json").read_text()), tmp_path / "gcs.tlog"
 
 
@@ -88,7 +89,7 @@ def test_followers_form_on_a_replayed_leader_as_in_a_live_flight(tmp_path):
     )
     # at 5x, not 10x: the mission's stale_timeout (0.5 s of flight) is then 0.1 wall s, and
     # a replay stalled longer by a busy machine is a stale leader, so a hold, so 1 m lost
-    summary, _ = fly_on_replayed_leader(tmp_path, text, tmp_path / "leader.tlog", speedup=5)
+    summary, _ = fly_on_replayed_leader(tmp_path, text, tmp_path / "leader.tlog", speedup=live(5))
     assert summary["phase"] == "done"
     f = summary["formation"]
     # the live flight's figures (tests/test_flight_udp.py)

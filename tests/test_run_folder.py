@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pace import live, stretch
 
 from flights.report import PLOTS
 from gcs.metrics import FlightMetrics
@@ -24,9 +25,10 @@ SHORT = ROOT / "tests" / "data" / "short_flight.yaml"
 FILES = ("gcs.tlog", "telemetry.csv", "metrics.json", "report.md", *PLOTS)
 
 
-def run(*args, timeout=180):
+def run(*args, timeout=180.0):
     proc = subprocess.run(
-        [sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+        [sys.executable, *args], cwd=ROOT, capture_output=True, text=True,
+        timeout=stretch(timeout),
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc
@@ -42,7 +44,8 @@ def offline_run(tmp_path_factory):
 @pytest.fixture(scope="module")
 def udp_run(tmp_path_factory):
     runs = tmp_path_factory.mktemp("runs")
-    proc = run("-m", "flights.demo", "--mission", str(SHORT), "--speedup", "8", "--runs", str(runs))
+    proc = run("-m", "flights.demo", "--mission", str(SHORT), "--speedup", f"{live(8):g}",
+               "--runs", str(runs))
     return (runs / "latest").resolve(), proc
 
 
@@ -210,7 +213,7 @@ def test_without_matplotlib_the_run_folder_is_written_and_says_why_there_are_no_
     out = tmp_path / "run"
     proc = subprocess.run(
         [sys.executable, "-m", "flights.run", str(SHORT), "--offline", "--out", str(out)],
-        cwd=ROOT, capture_output=True, text=True, timeout=180,
+        cwd=ROOT, capture_output=True, text=True, timeout=stretch(180),
         env={**os.environ, "PYTHONPATH": str(fake.parent)},
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]

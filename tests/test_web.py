@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import GcsProcess, start_sim
+from pace import live, stretch
 
 from flights.tlog_figures import _offset, interp, read_tlog
 from gcs.replay import read_tlog as read_records
@@ -31,7 +32,7 @@ from mission.wire import FrameDecoder
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "mission" / "paper_table3.yaml"
-SPEEDUP = 2.0
+SPEEDUP = live(2.0)
 CHROMIUM = os.environ.get("CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
 #: As the machine's notes say: no background networking on a closed network.
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -95,12 +96,12 @@ def test_the_view_in_chromium_shows_the_fleet_as_flown_and_holds_it(tmp_path):
             page.wait_for_function("() => window.formationView.replies.length >= 2")
             replies = page.evaluate("() => window.formationView.replies")
             b.close()
-        _, err = gcs.proc.communicate(timeout=90)
+        _, err = gcs.proc.communicate(timeout=stretch(90))
         gcs.lines.append(err)
     finally:
         gcs.proc.kill()
         sim.terminate()
-        sim.communicate(timeout=10)
+        sim.communicate(timeout=stretch(10))
     log = "".join(gcs.lines)
     result = json.loads(summary.read_text())
     assert result["phase"] == "done" and result["end_reason"] == "operator: abort to hold", log[
