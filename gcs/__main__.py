@@ -22,7 +22,7 @@ from pathlib import Path
 
 from gcs.station import run_live
 from gcs.web import DEFAULT_ADDRESS, WebAddressError, parse_address
-from mission.connection import ConnectionStringError, parse_connection
+from mission.connection import ConnectionStringError, parse_connection, same_endpoint
 from mission.loader import MissionError, load_mission
 from mission.wire import SigningKeyError, signing_key
 
@@ -135,6 +135,14 @@ def main(argv: list[str] | None = None) -> int:
             except ConnectionStringError as err:
                 print(f"gcs: {option}: {err}", file=sys.stderr)
                 return 2
+    for url in args.forward or ():
+        target = parse_connection(url)
+        links = args.listen or mission.gcs.links
+        own = next((link for link in links if same_endpoint(target, parse_connection(link))), None)
+        if own is not None:
+            print(f"gcs: --forward {url}: that is the GCS's own link {own}; forward to "
+                  "another port (the GCS would hear its own relay)", file=sys.stderr)  # fmt: skip
+            return 2
     web = None
     if args.web is not None:
         try:

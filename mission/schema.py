@@ -113,7 +113,8 @@ def _node(
         }
     else:
         out = {
-            "type": ["object", "null"] if optional else "object",
+            # null is an empty mapping to the loader: fine unless it needs keys
+            "type": ["object", "null"] if optional and not entry.required else "object",
             "additionalProperties": False,
             "properties": {
                 key: _node(value, f"{path}.{key}" if path else key, docs)

@@ -14,6 +14,7 @@ from mission.connection import (
     Connection,
     ConnectionStringError,
     parse_connection,
+    same_endpoint,
 )
 
 ACCEPTED = [
@@ -235,3 +236,23 @@ def test_serial_round_trip(device: str, baud: int) -> None:
     c = Connection("serial", device=device, baud=baud)
     assert parse_connection(str(c)) == c
     assert parse_connection(f"{device},{baud}") == c
+
+
+@pytest.mark.parametrize(
+    ("a", "b", "same"),
+    [
+        ("udpin:127.0.0.1:14550", "udpout:127.0.0.1:14550", True),
+        ("udpin:0.0.0.0:14550", "udpout:127.0.0.1:14550", True),
+        ("tcpin:localhost:5760", "udpin:[::]:5760", True),  # a port is a port to us
+        ("udpin:10.0.0.2:14550", "udpout:10.0.0.2:14550", True),
+        ("udpin:127.0.0.1:14550", "udpout:127.0.0.1:14551", False),
+        ("udpin:127.0.0.1:14550", "udpout:10.0.0.2:14550", False),  # another machine's port
+        ("udpin:127.0.0.1:0", "tcpin:127.0.0.1:0", False),  # two free ports
+        ("/dev/ttyUSB0:57600", "/dev/ttyUSB0,115200", True),
+        ("/dev/ttyUSB0", "/dev/ttyUSB1", False),
+        ("/dev/ttyUSB0", "udpin:127.0.0.1:14550", False),
+    ],
+)
+def test_same_endpoint(a: str, b: str, same: bool) -> None:
+    ca, cb = parse_connection(a), parse_connection(b)
+    assert same_endpoint(ca, cb) is same and same_endpoint(cb, ca) is same

@@ -145,6 +145,24 @@ class Listener:
         self.conn.close()
 
 
+@pytest.mark.parametrize(
+    ("listen", "forward"),
+    [
+        ([], "udpout:127.0.0.1:14550"),  # the mission's own link
+        (["--listen", "udpin:0.0.0.0:14600"], "udpout:127.0.0.1:14600"),
+        (["--listen", "udpin:127.0.0.1:14600"], "tcpin:localhost:14600"),
+    ],
+)
+def test_a_forward_to_the_gcs_own_link_is_refused(capsys, listen, forward):
+    """The GCS would hear its own relay (or could not bind the port twice): exit 2, saying
+    which link, before anything is opened."""
+    from gcs.__main__ import main
+
+    assert main([str(PAPER), *listen, "--forward", forward]) == 2
+    err = capsys.readouterr().err
+    assert f"--forward {forward}: that is the GCS's own link" in err, err
+
+
 pexpect = pytest.importorskip("pexpect")
 MAVPROXY = Path(PYTHON).parent / "mavproxy.py"
 

@@ -19,7 +19,15 @@ from hypothesis import strategies as st
 
 from mission import schema
 from mission.connection import CONNECTION_PATTERN, ConnectionStringError, parse_connection
-from mission.loader import MISSION, MissionError, _Conv, _ListOf, _Tagged, parse_mission
+from mission.loader import (
+    MISSION,
+    MissionError,
+    _Conv,
+    _ListOf,
+    _Section,
+    _Tagged,
+    parse_mission,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 #: The paper's mission, with a reference and a short profile of every segment type (each
@@ -172,6 +180,21 @@ def test_an_unknown_key_is_refused_by_both(section):
     data, key = with_value(f"{section}.bogus".lstrip("."), 1.0)
     assert schema_refuses(data)
     assert loader_refuses(data, key)
+
+
+NESTED = sorted(p for p, rule in KEYS.items() if isinstance(rule, _Section))
+
+
+@pytest.mark.parametrize("path", NESTED)
+def test_a_section_left_null_is_refused_by_both_where_it_needs_keys(path):
+    """null is an empty mapping: refused by both where the section needs keys
+    (``reference: null`` lacks lat, lon and alt), else valid by the schema (the loader
+    may still refuse it by a cross-check: a scripted ``leader: null`` has no segments)."""
+    data, key = with_value(path, None)
+    if KEYS[path].required:
+        assert schema_refuses(data) and loader_refuses(data, key), path
+    else:
+        assert not schema_refuses(data), path
 
 
 scalars = st.one_of(
