@@ -108,28 +108,24 @@ def fly_offline(
                 if m.formation_start is not None and sim.t - m.formation_start >= restart[0]:
                     dead_since = sim.t
                     station.close()
-            if dead_since is not None:
-                sim.step_frame()  # the vehicles fly on; what they send reaches nobody
-                clock.t = sim.t
-                if on_frame is not None:
-                    on_frame(sim, station)
-                if sim.t - dead_since >= restart[1]:
-                    station = GroundStation(mission)
-                    dead_since, restart = None, None
-                continue
-            if stop_when is not None and not stopping and stop_when(sim, station):
+            alive = dead_since is None  # else the vehicles fly on, heard by nobody
+            if alive and stop_when is not None and not stopping and stop_when(sim, station):
                 stopping = True
                 to_vehicles(station.shutdown(clock.t))
             out = sim.step_frame()
             clock.t = sim.t
-            for i, frame in out:
-                if keep is not None and not keep(sim.t, sim.specs[i].sysid, frame):
-                    continue
-                for msg, raw in decoder.feed(frame):
-                    to_vehicles(station.receive(msg, raw, clock.t))
-            to_vehicles(station.tick(clock.t))
+            if alive:
+                for i, frame in out:
+                    if keep is not None and not keep(sim.t, sim.specs[i].sysid, frame):
+                        continue
+                    for msg, raw in decoder.feed(frame):
+                        to_vehicles(station.receive(msg, raw, clock.t))
+                to_vehicles(station.tick(clock.t))
             if on_frame is not None:
                 on_frame(sim, station)
+            if not alive and sim.t - dead_since >= restart[1]:
+                station = GroundStation(mission)
+                dead_since, restart = None, None
         if not station.done:
             to_vehicles(station.shutdown(clock.t))
         end = sim.t + after
