@@ -344,11 +344,13 @@ def test_public_logs_replayed_over_udp_to_a_live_gcs_are_counted(log):
     if "spoofed" in name:
         assert leader["suspect_heartbeats"] > 1000 and 0 < link["mavlink1"] < link["packets"]
     # the mission's followers never come: the GCS waits and, past its connect timeout,
-    # says whom it missed; stopped before that, it shuts down cleanly
+    # says whom it missed; stopped before that, it shuts down cleanly: done, or still in
+    # its end phase when its wall-clock grace ran out (the replayed leader, its log over,
+    # never confirms a hold; END_TIMEOUT's 30 flight s outlast that grace below 10x)
     if summary["phase"] == "failed":
         assert "follower1 (sysid 2)" in summary["end_reason"]
     else:
-        assert (summary["phase"], summary["end_reason"]) == ("done", "shutdown")
+        assert summary["phase"] in ("done", "end") and summary["end_reason"] == "shutdown"
 
 
 def test_a_vehicle_first_heard_minutes_into_a_log_is_replayed_from_there(tmp_path):
