@@ -73,6 +73,10 @@ class Dialect:
     #: (PX4), so the GCS adds drag × velocity to it; False: it is the derivative of the
     #: velocity target, integrated into it (ArduCopter GUIDED).
     acceleration_feedforward: bool = False
+    #: True: a velocity setpoint is integrated into a position target of the autopilot's
+    #: own (ArduCopter GUIDED), so a vehicle flown by velocity keeps to its path; False: the
+    #: velocity is flown as it is (PX4), and the GCS steers a scripted leader to its path.
+    holds_path: bool = True
     #: The parameter that says what the vehicle does when setpoints stop, and its values
     #: for "hold" and "land", newest name first (empty: the autopilot has none to set).
     loss_params: tuple[tuple[str, dict[str, int]], ...] = field(default=())
@@ -114,6 +118,7 @@ PX4 = Dialect(
     prestream=0.5,
     takeoff_by_command=False,
     acceleration_feedforward=True,
+    holds_path=False,
     # v1.14+: COM_OBL_RC_ACT (5 Hold, 4 Land; 0 Position needs sticks, so with no RC it
     # ends in Return); before: COM_OBL_ACT (1 Hold, 0 Land)
     loss_params=(
@@ -202,15 +207,6 @@ def velocity_setpoint(
         )
     mask |= IGNORE_YAW if hold_yaw else IGNORE_YAW | IGNORE_YAW_RATE
     return _position_target(target, time_boot_ms, mask, vel=vel, acc=acc)
-
-
-def trajectory_setpoint(
-    target: int, time_boot_ms: int, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray
-) -> Message:
-    """SET_POSITION_TARGET_LOCAL_NED with position (local NED, m), velocity and acceleration
-    feedforward; yaw bits ignored (ArduCopter faces the direction of travel)."""
-    mask = IGNORE_YAW | IGNORE_YAW_RATE
-    return _position_target(target, time_boot_ms, mask, pos=pos, vel=vel, acc=acc)
 
 
 def position_setpoint(target: int, time_boot_ms: int, pos: np.ndarray) -> Message:

@@ -115,6 +115,14 @@ PARAM_RETRY = 1.0
 PARAM_TRIES = 3
 #: Samples are brought forward to the cycle time by at most this much, s.
 MAX_EXTRAPOLATION = 0.5
+#: A scripted leader is flown by velocity, like the followers, so that when the GCS dies
+#: every vehicle stops the same way (its autopilot brakes it once setpoints stop). The
+#: script's velocity gets this gain times the leader's distance from the script's path
+#: (1/s, ArduCopter's PSC_POSXY_P and PSC_POSZ_P defaults): up and down always, across
+#: the ground only on an autopilot that flies a velocity as it is (Dialect.holds_path) ...
+LEADER_PATH_GAIN = 1.0
+#: ... at most this much, m/s.
+LEADER_CORRECTION_MAX = 0.5
 #: What the operator can ask (``Manager.operate``).
 OPERATOR_ACTIONS = ("hold", "land", "resume", "abort")
 
@@ -357,6 +365,7 @@ class Manager:
             brake=f.approach_accel,
         )
         self._leader_cmd = np.full(3, math.nan)  # last velocity sent to a scripted leader
+        self._leader_correction = np.zeros(3)  # the part of it off its script's velocity
         self._leader_start: np.ndarray | None = None  # its local position at formation start
         self._follower_out: dict[int, Message] = {}
         self._params_out: list[Outgoing] = []  # PARAM_SETs of this tick
@@ -656,15 +665,15 @@ class Manager:
         return np.array([self._drag(f) for f in self.followers])
 
     def _plan(self, now: float) -> formation.LeaderPlan | None:
-        """A scripted leader's commanded motion now (the profile), for the law's feedforward."""
+        """A scripted leader's commanded motion now (the profile's, with the correction
+        last sent on top of its velocity), for the law's feedforward."""
         if self.profile is None:
             return None
         t_rel = self._t_rel(now)
         c = self.profile.at(t_rel)
         rate, rate_acc = self.profile.smoothed_course_rate(t_rel, self.params.course_rate_window)
-        return formation.LeaderPlan(
-            np.array([c.vel[0], c.vel[1], 0.0]), np.array([c.acc[0], c.acc[1], 0.0]), rate, rate_acc
-        )
+        vel = np.array([c.vel[0], c.vel[1], 0.0]) + self._leader_correction
+        return formation.LeaderPlan(vel, np.array([c.acc[0], c.acc[1], 0.0]), rate, rate_acc)
 
     def _record_cycle(
         self,
@@ -1020,14 +1029,18 @@ class Manager:
             and self._leader_start is not None
             and leader.sysid not in self.operator_landed
         ):
-            # the scripted leader flies the profile's path from where the formation started
+            # the scripted leader flies the profile's velocity, steered to its path from where
+            # the formation started (its altitude; across the ground on PX4)
             c = self.profile.at(t_rel)
             pos = self._leader_start.copy()
             pos[:2] += self.profile.path(t_rel)
             vel = np.array([c.vel[0], c.vel[1], 0.0])
             acc = np.array([c.acc[0], c.acc[1], 0.0])
             acc = drag.feedforward(acc, vel, self._drag(leader))
-            out.append((leader.sysid, ap.trajectory_setpoint(leader.sysid, ms, pos, vel, acc)))
+            self._leader_correction = self._correction(leader, now, pos)
+            vel = vel + self._leader_correction
+            out.append((leader.sysid, ap.velocity_setpoint(leader.sysid, ms, vel, acc,
+                                                           hold_yaw=False)))  # fmt: skip
             self._leader_cmd = vel
         why = self._out_of_hand(leader, now)
         if why == "stale" and self._may_coast(leader, now):
@@ -1050,6 +1063,29 @@ class Manager:
             # leader telemetry slower than the setpoint rate: keep the followers' stream alive
             out += [(sysid, msg) for sysid, msg in self._follower_out.items()]
         return out
+
+    def _correction(self, leader: VehicleState, now: float, pos: np.ndarray) -> np.ndarray:
+        """What the scripted leader's velocity gets on top of its script's (local NED m/s):
+        LEADER_PATH_GAIN x its distance from the script's position ``pos`` (local NED m; its
+        sample brought to ``now``), at most LEADER_CORRECTION_MAX; none while its
+        telemetry is stale.
+
+        Across the ground only where the autopilot does not keep to the path itself
+        (PX4). ArduCopter integrates the velocity into a position target of its own, so
+        it flies the script's path from where it is; a correction from the GCS as well, on
+        positions that come late and noisy, flew the formation worse there in gusts (turn
+        peak 0.15 m against 0.11) and chased the lag of every start from a hover."""
+        if leader.local_pos is None or not leader.fresh(now, self.gcs.stale_timeout):
+            return np.zeros(3)
+        here = leader.local_pos + leader.local_vel * _age(leader, now)
+        off = pos - here
+        if self._dialect(leader).holds_path:
+            off[:2] = 0.0
+        correction = LEADER_PATH_GAIN * off
+        norm = float(np.linalg.norm(correction))
+        if norm > LEADER_CORRECTION_MAX:
+            correction *= LEADER_CORRECTION_MAX / norm
+        return correction
 
     def _bring_back(self, now: float, setpoint_due: bool) -> list[Outgoing]:
         """A follower that rebooted in flight (its time went back: on the ground, disarmed,

@@ -324,8 +324,10 @@ def _coasted(track: dict[int, list[tuple[float, ...]]], mission) -> dict:
     samples (``track[sysid]``: (received, monotonic s; its time_boot, s; x, y, m; vx, vy,
     m/s)): its speed in the first sample, m/s (``speed``), how far it moved, m
     (``moved``), how long until it was slower than 0.2 m/s for good, s of its own time
-    (``stopped``; None: never), and the closest two came, m (``closest``: each local
-    frame placed at the vehicle's mission start, its home; samples compared as received).
+    (``stopped``; None: never), how far behind the leader each follower stayed at least,
+    along the leader's course as the GCS died, m (``behind``; negative: it passed it),
+    and the closest two came, m (``closest``: each local frame placed at the vehicle's
+    mission start, its home; samples compared as received).
     """
     import numpy as np
 
@@ -355,6 +357,12 @@ def _coasted(track: dict[int, list[tuple[float, ...]]], mission) -> dict:
         return np.column_stack([np.interp(grid, t, xy[:, k]) for k in (0, 1)])
 
     ids = sorted(placed)
+    lead = mission.leader_vehicle.sysid
+    first = np.array(track[lead][0][4:6])
+    course = first / np.linalg.norm(first)  # the leader's as the GCS died
+    out["behind"] = {
+        str(k): float(np.min((at(lead) - at(k)) @ course)) for k in ids if k != lead
+    }
     out["closest"] = min(
         float(np.min(np.linalg.norm(at(a) - at(b), axis=1)))
         for i, a in enumerate(ids) for b in ids[i + 1:]

@@ -515,6 +515,43 @@ def test_a_gcs_started_against_an_airborne_fleet_attaches_and_flies_the_formatio
 
 
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_when_the_gcs_dies_every_vehicle_stops_alike_and_no_follower_overruns_the_leader(
+    flavour,
+):
+    """The GCS killed 5 s into a 1.5 m/s leg (nothing more is sent). The leader is flown
+    by velocity like the followers, so every autopilot stops the same way once the
+    setpoints stop (ArduCopter coasts GUID_TIMEOUT and brakes, PX4 holds after
+    COM_OF_LOSS_T): none flies back more than 0.4 m (a leader flown by position target
+    flew 0.6 m back to it on ArduCopter, while its followers braked and one passed it),
+    every follower stays behind the leader along its course, all stop within 8 s, and no
+    two come within 0.7 m."""
+    rows, stations = [], []
+
+    def hook(sim, station):
+        if station not in stations:
+            stations.append(station)
+        rows.append((sim.t, sim.vehicles.pos.copy(), sim.vehicles.vel.copy()))
+
+    fly_offline(short(seconds=30.0), flavour=flavour, restart=(5.0, 12.0), on_frame=hook)
+    died = stations[0].manager.formation_start + 5.0
+    dead = [r for r in rows if died <= r[0] < died + 12.0]
+    t = np.array([r[0] for r in dead]) - died
+    pos, vel = np.array([r[1] for r in dead]), np.array([r[2] for r in dead])
+    course = vel[0, 0, :2] / np.linalg.norm(vel[0, 0, :2])  # the leader's, as the GCS died
+    travel = (pos[:, :, :2] - pos[0, :, :2]) @ course  # each vehicle's, m
+    back = travel.max(axis=0) - travel[-1]
+    assert np.all(back <= 0.4), back
+    along = (pos[:, 1:, :2] - pos[:, :1, :2]) @ course  # each follower ahead of the leader, m
+    assert np.all(along < 0.0), along.max(axis=0)
+    speed = np.linalg.norm(vel[:, :, :2], axis=2)
+    moving = np.flatnonzero((speed >= 0.2).any(axis=1))
+    assert t[moving[-1]] <= 8.0, speed[-1]
+    gaps = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=3)
+    gaps[:, np.arange(5), np.arange(5)] = np.inf
+    assert gaps.min() >= 0.7, gaps.min()
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
 def test_a_follower_that_reboots_in_flight_is_brought_up_again_and_rejoins(flavour):
     """follower2's flight controller restarts 5 s into the formation: its motors stop and
     it falls, its clock starts again. The others fly on; it is brought up again from

@@ -213,11 +213,13 @@ def test_px4_holds_when_the_gcs_dies_and_a_new_gcs_attaches(tmp_path):
     """With COM_OBL_RC_ACT set to Hold at bring-up, PX4 keeps its last setpoint for
     COM_OF_LOSS_T after the GCS is killed, then holds: never Return, which would fly
     every follower home across the others. A GCS started then attaches to the hovering
-    pair (OFFBOARD again, no takeoff) and flies the formation. The follower that overran
-    its leader when the first GCS died starts 4-5 m off its slot, and PX4 SIH's estimator
-    floor (README) keeps it from "formed" (0.3 m held 3 s) within the 30 s (a normal
-    flight of this pair formed after 16 s): measured RMS 1.02 m over the phase."""
+    pair (OFFBOARD again, no takeoff) and flies the formation; PX4 SIH's estimator floor
+    (README) may keep it from "formed" (0.3 m held 3 s) within the 30 s. Both stop alike,
+    flown by velocity: measured 4.9 and 4.8 m moved, the follower at least 1.7 m behind
+    the leader (a leader flown by a position target had been passed by 4-6 m)."""
     seen = run_gcs_dies("px4-sih", PAIR, 2, tmp_path, restart=30.0)
+    assert abs(seen["moved"]["1"] - seen["moved"]["2"]) <= 1.0, seen
+    assert seen["behind"]["2"] >= 0.5, seen
     for sysid in ("1", "2"):
         assert seen["modes"][sysid][-1] == PX4_HOLD, seen
         assert PX4_RTL not in seen["modes"][sysid], seen
@@ -233,23 +235,23 @@ def test_arducopter_brakes_and_holds_in_guided_when_the_gcs_dies_and_a_new_gcs_a
     """GUID_TIMEOUT: the last velocity for 3 s, then a stop, still in GUIDED. A GCS started
     then attaches to the hovering pair (no takeoff) and flies the formation.
 
-    Not yet as the issue asks (every vehicle stopping alike): the leader, flown by position
-    + velocity, overshoots the target it had when it timed out by 1.3 m and flies back to
-    it; the follower brakes from its velocity (1.7 m from 2 m/s) and stays. It ends 0.7 m
-    ahead of the leader, 1 m to its side, though its slot is 2 m behind (measured: closest
-    1.0 m). Anchoring the followers' setpoints at their positions would stop them alike,
-    but tried on the paper flight it let the formation slip (0.29 m RMS after the turn
-    against 0.03 m)."""
+    Every vehicle stops the same way: the leader is flown by velocity like its follower
+    (a leader flown by a position + velocity target overshot its timed-out target by
+    1.3 m and flew back to it, and its braking follower ended 0.7 m ahead of it).
+    Measured: both moved 7.6 m and stopped 4.3 s after, the follower 2.0 m behind the
+    leader all along (its slot is 2 m behind), closest 2.2 m."""
     seen = run_gcs_dies("arducopter-sitl", PAIR, 4, tmp_path, restart=20.0)
     assert seen["modes"]["2"] == [GUIDED], seen
     for sysid in ("1", "2"):
-        v = seen["speed"][sysid]  # as the first GCS died: 2.0 m/s, 2.5 catching up
+        v = seen["speed"][sysid]  # as the first GCS died: 2.0 m/s
         # its last velocity for (at most) GUID_TIMEOUT, then a stop of 1.7 m from 2 m/s
         assert seen["moved"][sysid] <= 3.0 * v + 0.5 * v * v + 0.3, seen
-        # stopped for good within 3 s and a 4 s stop (measured 4.4 s follower, 6.5 leader)
+        # stopped for good within 3 s and a 4 s stop
         assert seen["stopped"][sysid] is not None, seen
         assert seen["stopped"][sysid] <= 8.0, seen
-    assert seen["closest"] >= 0.8, seen
+    assert abs(seen["moved"]["1"] - seen["moved"]["2"]) <= 0.5, seen  # alike
+    assert seen["behind"]["2"] >= 1.0, seen  # never overran the leader
+    assert seen["closest"] >= 1.5, seen
     assert_attached(seen["restarted"])
 
 
