@@ -1021,6 +1021,7 @@ class Manager:
             return out
         ms = self._ms(now)
         if self.paused_since is not None:  # the operator's hold: nobody moves
+            self._leader_correction = np.zeros(3)
             if not self.external_leader and leader.sysid not in self.operator_landed:
                 out.append((leader.sysid, ap.velocity_setpoint(leader.sysid, ms, np.zeros(3))))
             return out + self._hold_followers(now)
@@ -1042,6 +1043,8 @@ class Manager:
             out.append((leader.sysid, ap.velocity_setpoint(leader.sysid, ms, vel, acc,
                                                            hold_yaw=False)))  # fmt: skip
             self._leader_cmd = vel
+        else:
+            self._leader_correction = np.zeros(3)  # not flown by this GCS (any more)
         why = self._out_of_hand(leader, now)
         if why == "stale" and self._may_coast(leader, now):
             if not self._leader_stale:
@@ -1249,6 +1252,7 @@ class Manager:
                 self._leader_start[:2] -= self.profile.path(self._t_rel(now))
                 self._leader_start[2] = z
             self.paused_since = None
+            self._leader_correction = np.zeros(3)  # its path moved: none is known yet
             self.law_state = formation.LawState()
             done.append(f"the formation, after {held_for:.1f} s")
         if not done:

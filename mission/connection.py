@@ -159,12 +159,14 @@ def _local(host: str) -> bool:
 
 def same_endpoint(a: Connection, b: Connection) -> bool:
     """Whether ``a`` and ``b`` name the same port on this machine or the same serial device:
-    the same port (not 0) on one host, or on two local ones (a wildcard, loopback or
-    ``localhost``). A GCS forwarding to one of its own links would hear its own relay,
-    or fail to bind the port twice."""
+    the same transport (UDP or TCP, separate port spaces) and port (not 0), on one host or
+    on two local ones (a wildcard, loopback or ``localhost``). A GCS forwarding to one of
+    its own links would hear its own relay, or fail to bind the port twice."""
     if a.kind == "serial" or b.kind == "serial":
         return a.kind == b.kind and a.device == b.device
-    if not a.port or a.port != b.port or a.host is None or b.host is None:
+    if a.kind[:3] != b.kind[:3] or not a.port or a.port != b.port:
+        return False
+    if a.host is None or b.host is None:
         return False
     return a.host == b.host or (_local(a.host) and _local(b.host))
 

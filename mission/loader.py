@@ -428,7 +428,8 @@ class _ListOf:
 @dataclass(frozen=True)
 class _Section:
     """A mapping's keys, in the order messages list them: each a value (_Conv), a nested
-    mapping (_Section, which may be left empty or null) or a list (_ListOf)."""
+    mapping (_Section, which may be left empty or null: an empty mapping, refused when it
+    has ``required`` keys) or a list (_ListOf)."""
 
     entries: dict[str, _Conv[Any] | _Section | _ListOf]
     required: tuple[str, ...] = ()

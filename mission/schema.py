@@ -88,7 +88,8 @@ def _node(
     entry: _Conv[Any] | _Section | _ListOf | _Tagged, path: str, docs: dict[str, str],
     *, optional: bool = True,
 ) -> dict[str, Any]:  # fmt: skip
-    """The schema of one key's value at ``path``; a nested mapping may be null (empty)."""
+    """The schema of one key's value at ``path``; a nested mapping may be null (empty)
+    unless it needs keys."""
     if isinstance(entry, _Conv):
         out = dict(entry.schema)
     elif isinstance(entry, _ListOf):

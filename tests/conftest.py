@@ -39,6 +39,9 @@ NAN = math.nan
 Record = tuple[float, int, Message]
 
 
+Addr = tuple[str, int]
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_configure(config: pytest.Config) -> None:
     """Every test's timeout (``--timeout`` and ``timeout`` marks alike) is written for
@@ -60,7 +63,6 @@ def pytest_report_header() -> str:
         f"(tests/pace.py), so a test written for 8x flies at {live(8):g}x and for 4x at "
         f"{live(4):g}x, its wall-clock guards {SLOWNESS:.2f}x as long"
     )
-Addr = tuple[str, int]
 
 
 class Gcs:

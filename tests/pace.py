@@ -21,6 +21,7 @@ written speedups anyway, ``4`` to try a slow machine's speeds on a fast one).
 
 from __future__ import annotations
 
+import math
 import os
 import statistics
 import time
@@ -57,13 +58,15 @@ def _slowness() -> float:
         value = float(given)
     except ValueError:
         raise ValueError(f"{SLOWNESS_ENV}={given!r} is not a number") from None
-    if not value >= 1.0:
-        raise ValueError(f"{SLOWNESS_ENV}={given!r} must be at least 1")
+    if not 1.0 <= value < math.inf:
+        raise ValueError(f"{SLOWNESS_ENV}={given!r} must be a finite number, at least 1")
     return value
 
 
-#: This machine against the reference one (>= 1), measured once per test session.
+#: This machine against the reference one (>= 1), measured once per test session; the
+#: test helpers' own subprocesses (tests/stacks.py) inherit it rather than measure again.
 SLOWNESS = _slowness()
+os.environ[SLOWNESS_ENV] = repr(SLOWNESS)
 
 
 def live(nominal: float, floor: float = 1.0) -> float:

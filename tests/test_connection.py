@@ -243,7 +243,8 @@ def test_serial_round_trip(device: str, baud: int) -> None:
     [
         ("udpin:127.0.0.1:14550", "udpout:127.0.0.1:14550", True),
         ("udpin:0.0.0.0:14550", "udpout:127.0.0.1:14550", True),
-        ("tcpin:localhost:5760", "udpin:[::]:5760", True),  # a port is a port to us
+        ("tcpin:localhost:5760", "tcp:[::1]:5760", True),
+        ("tcpin:localhost:5760", "udpin:[::]:5760", False),  # TCP and UDP: two port spaces
         ("udpin:10.0.0.2:14550", "udpout:10.0.0.2:14550", True),
         ("udpin:127.0.0.1:14550", "udpout:127.0.0.1:14551", False),
         ("udpin:127.0.0.1:14550", "udpout:10.0.0.2:14550", False),  # another machine's port

@@ -150,7 +150,7 @@ class Listener:
     [
         ([], "udpout:127.0.0.1:14550"),  # the mission's own link
         (["--listen", "udpin:0.0.0.0:14600"], "udpout:127.0.0.1:14600"),
-        (["--listen", "udpin:127.0.0.1:14600"], "tcpin:localhost:14600"),
+        (["--listen", "tcpin:127.0.0.1:14600"], "tcpin:localhost:14600"),
     ],
 )
 def test_a_forward_to_the_gcs_own_link_is_refused(capsys, listen, forward):

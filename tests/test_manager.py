@@ -547,7 +547,8 @@ def test_when_the_gcs_dies_every_vehicle_stops_alike_and_no_follower_overruns_th
     moving = np.flatnonzero((speed >= 0.2).any(axis=1))
     assert t[moving[-1]] <= 8.0, speed[-1]
     gaps = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=3)
-    gaps[:, np.arange(5), np.arange(5)] = np.inf
+    every = np.arange(pos.shape[1])
+    gaps[:, every, every] = np.inf
     assert gaps.min() >= 0.7, gaps.min()
 
 

@@ -19,19 +19,21 @@ from pathlib import Path
 
 from conftest import GcsProcess, start_sim
 from impairment import Relay, bound
+from pace import live, stretch
 
 from mission.wire import FrameEncoder, Signing, mavlink
 
 ROOT = Path(__file__).resolve().parent.parent
 PAIR = ROOT / "mission" / "pair_straight.yaml"
 PASSPHRASE = "formation-gcs test key"
+SPEEDUP = live(5)
 
 
 def test_a_signed_flight_refuses_forgeries_replays_and_unsigned_commands(tmp_path: Path) -> None:
     key_file = tmp_path / "fleet.key"
     key_file.write_text(PASSPHRASE + "\n")
     summary = tmp_path / "summary.json"
-    gcs_run = GcsProcess(PAIR, "--speedup", "5", "--signing-key", str(key_file),
+    gcs_run = GcsProcess(PAIR, "--speedup", f"{SPEEDUP:g}", "--signing-key", str(key_file),
                          "--summary", str(summary), "--quiet")  # fmt: skip
     gcs, gcs_addr = gcs_run.proc, ("127.0.0.1", gcs_run.port)
     relay = Relay(gcs_addr)
@@ -50,12 +52,12 @@ def test_a_signed_flight_refuses_forgeries_replays_and_unsigned_commands(tmp_pat
             time.sleep(0.02)
         sim = start_sim(
             "--mission", str(PAIR), "--connect", f"udpout:127.0.0.1:{relay.port}",
-            "--speedup", "5", "--estimate-delay", "2", "--signing-key", str(key_file),
+            "--speedup", f"{SPEEDUP:g}", "--estimate-delay", "2", "--signing-key", str(key_file),
         )  # fmt: skip
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + stretch(60)
         while len(relay.leader_frames) < 200 and time.monotonic() < deadline:
             time.sleep(0.1)
-        time.sleep(4.0)  # in the formation by now
+        gcs_run.wait_for("phase formation")
         assert relay.leader_up is not None and relay.leader_addr is not None
         # genuine leader frames again, along the leader's own path: replays
         for frame in relay.leader_frames[100:120]:
@@ -66,13 +68,13 @@ def test_a_signed_flight_refuses_forgeries_replays_and_unsigned_commands(tmp_pat
         )
         for _ in range(5):
             relay.down.sendto(FrameEncoder(255, 190).encode(disarm), relay.leader_addr)
-        _, err = gcs.communicate(timeout=90)
+        _, err = gcs.communicate(timeout=stretch(90))
     finally:
         relay.stop.set()
         gcs.kill()
         if sim is not None:
             sim.terminate()
-            sim.communicate(timeout=10)
+            sim.communicate(timeout=stretch(10))
         forger.close()
     err = "".join(gcs_run.lines) + err
     assert gcs.returncode == 0, err[-3000:]
