@@ -74,8 +74,11 @@ class Dialect:
     #: velocity target, integrated into it (ArduCopter GUIDED).
     acceleration_feedforward: bool = False
     #: True: a velocity setpoint is integrated into a position target of the autopilot's
-    #: own (ArduCopter GUIDED), so a vehicle flown by velocity keeps to its path; False: the
-    #: velocity is flown as it is (PX4), and the GCS steers a scripted leader to its path.
+    #: own (ArduCopter GUIDED), so a scripted leader is flown by velocity like its followers
+    #: and, when setpoints stop, stops as they do; False: the velocity is flown as it is
+    #: (PX4), and a scripted leader is flown by position + velocity target (flown by
+    #: velocity, steered to its path by the GCS on its estimate, PX4 SIH's formation
+    #: once reached 3.3 m RMS).
     holds_path: bool = True
     #: The parameter that says what the vehicle does when setpoints stop, and its values
     #: for "hold" and "land", newest name first (empty: the autopilot has none to set).
@@ -207,6 +210,15 @@ def velocity_setpoint(
         )
     mask |= IGNORE_YAW if hold_yaw else IGNORE_YAW | IGNORE_YAW_RATE
     return _position_target(target, time_boot_ms, mask, vel=vel, acc=acc)
+
+
+def trajectory_setpoint(
+    target: int, time_boot_ms: int, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray
+) -> Message:
+    """SET_POSITION_TARGET_LOCAL_NED with position (local NED, m), velocity and acceleration
+    feedforward; yaw bits ignored."""
+    mask = IGNORE_YAW | IGNORE_YAW_RATE
+    return _position_target(target, time_boot_ms, mask, pos=pos, vel=vel, acc=acc)
 
 
 def position_setpoint(target: int, time_boot_ms: int, pos: np.ndarray) -> Message:

@@ -115,14 +115,12 @@ PARAM_RETRY = 1.0
 PARAM_TRIES = 3
 #: Samples are brought forward to the cycle time by at most this much, s.
 MAX_EXTRAPOLATION = 0.5
-#: A scripted leader is flown by velocity, like the followers, so that when the GCS dies
-#: every vehicle stops the same way (its autopilot brakes it once setpoints stop). The
-#: script's velocity gets this gain times the leader's distance from the script's path
-#: (1/s, ArduCopter's PSC_POSXY_P and PSC_POSZ_P defaults): up and down always, across
-#: the ground only on an autopilot that flies a velocity as it is (Dialect.holds_path) ...
-LEADER_PATH_GAIN = 1.0
-#: ... at most this much, m/s.
-LEADER_CORRECTION_MAX = 0.5
+#: On ArduCopter a scripted leader is flown by velocity, like the followers, so that when
+#: the GCS dies every vehicle stops the same way (Dialect.holds_path); its altitude is
+#: held by this gain times its height off the script's (1/s, ArduCopter's PSC_POSZ_P) ...
+LEADER_ALTITUDE_GAIN = 1.0
+#: ... at most this fast, m/s.
+LEADER_CLIMB_MAX = 0.5
 #: What the operator can ask (``Manager.operate``).
 OPERATOR_ACTIONS = ("hold", "land", "resume", "abort")
 
@@ -1030,18 +1028,21 @@ class Manager:
             and self._leader_start is not None
             and leader.sysid not in self.operator_landed
         ):
-            # the scripted leader flies the profile's velocity, steered to its path from where
-            # the formation started (its altitude; across the ground on PX4)
+            # the scripted leader flies the profile from where the formation started: by
+            # velocity on ArduCopter (its altitude held), by position + velocity on PX4
             c = self.profile.at(t_rel)
             pos = self._leader_start.copy()
             pos[:2] += self.profile.path(t_rel)
             vel = np.array([c.vel[0], c.vel[1], 0.0])
             acc = np.array([c.acc[0], c.acc[1], 0.0])
             acc = drag.feedforward(acc, vel, self._drag(leader))
-            self._leader_correction = self._correction(leader, now, pos)
-            vel = vel + self._leader_correction
-            out.append((leader.sysid, ap.velocity_setpoint(leader.sysid, ms, vel, acc,
-                                                           hold_yaw=False)))  # fmt: skip
+            if self._dialect(leader).holds_path:
+                self._leader_correction = self._climb(leader, now, pos)
+                vel = vel + self._leader_correction
+                setpoint = ap.velocity_setpoint(leader.sysid, ms, vel, acc, hold_yaw=False)
+            else:
+                setpoint = ap.trajectory_setpoint(leader.sysid, ms, pos, vel, acc)
+            out.append((leader.sysid, setpoint))
             self._leader_cmd = vel
         else:
             self._leader_correction = np.zeros(3)  # not flown by this GCS (any more)
@@ -1067,28 +1068,23 @@ class Manager:
             out += [(sysid, msg) for sysid, msg in self._follower_out.items()]
         return out
 
-    def _correction(self, leader: VehicleState, now: float, pos: np.ndarray) -> np.ndarray:
-        """What the scripted leader's velocity gets on top of its script's (local NED m/s):
-        LEADER_PATH_GAIN x its distance from the script's position ``pos`` (local NED m; its
-        sample brought to ``now``), at most LEADER_CORRECTION_MAX; none while its
-        telemetry is stale.
+    def _climb(self, leader: VehicleState, now: float, pos: np.ndarray) -> np.ndarray:
+        """The vertical velocity a scripted leader flown by velocity gets to hold the
+        script's altitude (local NED m/s, as a 3-vector): LEADER_ALTITUDE_GAIN x its height
+        off ``pos``'s (its sample brought to ``now``), at most LEADER_CLIMB_MAX; none while
+        its telemetry is stale.
 
-        Across the ground only where the autopilot does not keep to the path itself
-        (PX4). ArduCopter integrates the velocity into a position target of its own, so
-        it flies the script's path from where it is; a correction from the GCS as well, on
-        positions that come late and noisy, flew the formation worse there in gusts (turn
-        peak 0.15 m against 0.11) and chased the lag of every start from a hover."""
-        if leader.local_pos is None or not leader.fresh(now, self.gcs.stale_timeout):
-            return np.zeros(3)
-        here = leader.local_pos + leader.local_vel * _age(leader, now)
-        off = pos - here
-        if self._dialect(leader).holds_path:
-            off[:2] = 0.0
-        correction = LEADER_PATH_GAIN * off
-        norm = float(np.linalg.norm(correction))
-        if norm > LEADER_CORRECTION_MAX:
-            correction *= LEADER_CORRECTION_MAX / norm
-        return correction
+        Across the ground none: ArduCopter integrates the velocity into a position target
+        of its own, so it flies the script's path from where it is. A correction from the
+        GCS as well, on positions that come late and noisy, flew the formation worse in
+        gusts (turn peak 0.15 m against 0.11) and chased the lag of every start from a
+        hover."""
+        climb = np.zeros(3)
+        if leader.local_pos is not None and leader.fresh(now, self.gcs.stale_timeout):
+            down = leader.local_pos[2] + leader.local_vel[2] * _age(leader, now)
+            gain = LEADER_ALTITUDE_GAIN * (pos[2] - down)
+            climb[2] = min(max(gain, -LEADER_CLIMB_MAX), LEADER_CLIMB_MAX)
+        return climb
 
     def _bring_back(self, now: float, setpoint_due: bool) -> list[Outgoing]:
         """A follower that rebooted in flight (its time went back: on the ground, disarmed,

@@ -9,6 +9,7 @@ command (the formation flies on); ``--forward-commands`` lets the set through.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import threading
 import time
@@ -202,7 +203,9 @@ def test_mavproxy_and_a_pymavlink_listener_watch_the_formation_read_only(tmp_pat
         _, err = gcs.proc.communicate(timeout=stretch(90))
         gcs.lines.append(err)
         child.sendintr()
-        child.expect(pexpect.EOF, timeout=stretch(10))
+        # retrying the GCS's closed port, MAVProxy can miss a Ctrl-C: it is ended below
+        with contextlib.suppress(pexpect.TIMEOUT):
+            child.expect(pexpect.EOF, timeout=stretch(10))
     finally:
         child.logfile_read.close()
         if child.isalive():

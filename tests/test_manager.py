@@ -518,13 +518,13 @@ def test_a_gcs_started_against_an_airborne_fleet_attaches_and_flies_the_formatio
 def test_when_the_gcs_dies_every_vehicle_stops_alike_and_no_follower_overruns_the_leader(
     flavour,
 ):
-    """The GCS killed 5 s into a 1.5 m/s leg (nothing more is sent). The leader is flown
-    by velocity like the followers, so every autopilot stops the same way once the
-    setpoints stop (ArduCopter coasts GUID_TIMEOUT and brakes, PX4 holds after
-    COM_OF_LOSS_T): none flies back more than 0.4 m (a leader flown by position target
-    flew 0.6 m back to it on ArduCopter, while its followers braked and one passed it),
-    every follower stays behind the leader along its course, all stop within 8 s, and no
-    two come within 0.7 m."""
+    """The GCS killed 5 s into a 1.5 m/s leg (nothing more is sent). An ArduPilot leader
+    is flown by velocity like the followers, so every vehicle coasts GUID_TIMEOUT and
+    brakes the same way (flown by a position target it flew 0.6 m back to it while its
+    followers braked and one passed it); PX4 holds every vehicle after COM_OF_LOSS_T
+    (its leader still on a position target: on our simulator it stops with the others,
+    not on PX4 SIH, README). None flies back more than 0.4 m, every follower stays behind
+    the leader along its course, all stop within 8 s, and no two come within 0.7 m."""
     rows, stations = [], []
 
     def hook(sim, station):
