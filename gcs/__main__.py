@@ -22,7 +22,12 @@ from pathlib import Path
 
 from gcs.station import run_live
 from gcs.web import DEFAULT_ADDRESS, WebAddressError, parse_address
-from mission.connection import ConnectionStringError, parse_connection, same_endpoint
+from mission.connection import (
+    Connection,
+    ConnectionStringError,
+    parse_connection,
+    same_endpoint,
+)
 from mission.loader import MissionError, load_mission
 from mission.wire import SigningKeyError, signing_key
 
@@ -128,17 +133,18 @@ def main(argv: list[str] | None = None) -> int:
     except MissionError as err:
         print(f"gcs: {err}", file=sys.stderr)
         return 2
+    parsed: dict[str, Connection] = {}
     for option, urls in (("--listen", args.listen), ("--forward", args.forward)):
         for url in urls or ():
             try:
-                parse_connection(url)
+                parsed[url] = parse_connection(url)
             except ConnectionStringError as err:
                 print(f"gcs: {option}: {err}", file=sys.stderr)
                 return 2
+    links = [(link, parsed.get(link) or parse_connection(link))
+             for link in args.listen or mission.gcs.links]  # fmt: skip
     for url in args.forward or ():
-        target = parse_connection(url)
-        links = args.listen or mission.gcs.links
-        own = next((link for link in links if same_endpoint(target, parse_connection(link))), None)
+        own = next((text for text, link in links if same_endpoint(parsed[url], link)), None)
         if own is not None:
             print(f"gcs: --forward {url}: that is the GCS's own link {own}; forward to "
                   "another port (the GCS would hear its own relay)", file=sys.stderr)  # fmt: skip

@@ -525,18 +525,12 @@ def test_when_the_gcs_dies_every_vehicle_stops_alike_and_no_follower_overruns_th
     (its leader still on a position target: on our simulator it stops with the others,
     not on PX4 SIH, README). None flies back more than 0.4 m, every follower stays behind
     the leader along its course, all stop within 8 s, and no two come within 0.7 m."""
-    rows, stations = [], []
-
-    def hook(sim, station):
-        if station not in stations:
-            stations.append(station)
-        rows.append((sim.t, sim.vehicles.pos.copy(), sim.vehicles.vel.copy()))
-
-    fly_offline(short(seconds=30.0), flavour=flavour, restart=(5.0, 12.0), on_frame=hook)
-    died = stations[0].manager.formation_start + 5.0
-    dead = [r for r in rows if died <= r[0] < died + 12.0]
-    t = np.array([r[0] for r in dead]) - died
-    pos, vel = np.array([r[1] for r in dead]), np.array([r[2] for r in dead])
+    rec = Recorder()
+    fly_offline(short(seconds=30.0), flavour=flavour, restart=(5.0, 12.0), on_frame=rec)
+    died = rec.at(5.0)["t"]  # the first GCS's formation time, until the new one starts
+    dead = [r for r in rec.rows if died <= r["t"] < died + 12.0]
+    t = np.array([r["t"] for r in dead]) - died
+    pos, vel = np.array([r["pos"] for r in dead]), np.array([r["vel"] for r in dead])
     course = vel[0, 0, :2] / np.linalg.norm(vel[0, 0, :2])  # the leader's, as the GCS died
     travel = (pos[:, :, :2] - pos[0, :, :2]) @ course  # each vehicle's, m
     back = travel.max(axis=0) - travel[-1]
