@@ -23,7 +23,11 @@ slot (forward, right) of follower i (DESIGN.md, "The formation law"):
    overshooting (no effect close to the slot, where K_p |e| is below it),
    anti-windup (integration only within ``integrator_zone`` of the slot, none
    while the speed limit holds the command, and a bound), integrator reset when a
-   follower (re)joins, non-finite input refused; the acceleration limit only shapes
+   follower (re)joins, non-finite input refused; optionally (``velocity_integrator``,
+   for vehicles with no velocity integrator of their own) each follower's velocity
+   shortfall, NED, integrated against a first-order model of its response
+   (``velocity_lag``, the acceleration fed forward) and added to the command, bounded,
+   frozen while a limit holds the command; the acceleration limit only shapes
    the command (noisy positions trip it cycle after cycle: it must not also drop the
    acceleration feedforward and the integral, which let the followers slide outwards
    in a turn);
@@ -136,6 +140,9 @@ class LawState:
     leader_acc: np.ndarray | None = None  # (3,) filtered leader acceleration
     integral: np.ndarray | None = None  # (M, 2) ∫e dt, leader frame, m·s
     last_cmd: np.ndarray | None = None  # (M, 2) last horizontal command, m/s
+    vel_bias: np.ndarray | None = None  # (M, 2) velocity integrator's output, NED, m/s
+    vel_expected: np.ndarray | None = None  # (M, 2) what its input says they should fly, m/s
+    last_acc: np.ndarray | None = None  # (M, 2) last horizontal acceleration feedforward, m/s²
     active: np.ndarray | None = None  # (M,) followers commanded at the last step
 
 
@@ -329,6 +336,22 @@ def step(
     joined = fresh & ~active
     integral[joined] = 0.0
     last_cmd[joined] = vel[joined, :2]
+    bias = np.zeros((m, 2)) if st.vel_bias is None else st.vel_bias.copy()
+    bias[joined] = 0.0
+    expected = vel[:, :2].copy() if st.vel_expected is None else st.vel_expected.copy()
+    expected[joined] = vel[joined, :2]
+    bias_trial = bias
+    if p.velocity_integrator > 0.0 and dt > 0:
+        # the velocity the follower fell short of: what the law's last command (without
+        # this integrator's own part) should have brought by now, through a lag of
+        # velocity_lag, against its report
+        last_acc = np.zeros((m, 2)) if st.last_acc is None else st.last_acc
+        lag = dt / (p.velocity_lag + dt)
+        expected += last_acc * dt + lag * (last_cmd - bias - expected)
+        bias_trial = bias + p.velocity_integrator * dt * (expected - vel[:, :2])
+        norm = np.hypot(bias_trial[:, 0], bias_trial[:, 1])
+        big = norm > p.velocity_integrator_limit
+        bias_trial[big] *= (p.velocity_integrator_limit / norm[big])[:, None]
 
     s = slots[:, :2]
     # the sample brought to the cycle instant, turning at the course rate
@@ -373,7 +396,7 @@ def step(
     cap = np.sqrt((a * tau_r) ** 2 + 2.0 * a * dist) - a * tau_r
     capped = size > cap
     correction[capped] *= (cap[capped] / size[capped])[:, None]
-    cmd = correction @ r.T + ff
+    cmd = correction @ r.T + ff + bias_trial
 
     # saturation: speed, then acceleration (rate of change of the command)
     speed = np.linalg.norm(cmd, axis=1)
@@ -387,6 +410,9 @@ def step(
         cmd[fast] = last_cmd[fast] + change[fast] * (limit / step_norm[fast])[:, None]
     # anti-windup: no integration while the speed limit holds the command
     integral = np.where((over | ~fresh)[:, None], integral, trial)
+    if dt > 0:
+        # nor while the acceleration limit does (the vehicle is meant to lag)
+        bias = np.where((over | fast | ~fresh)[:, None], bias, bias_trial)
 
     vz = p.vertical_kp * (aim[:, 2] - pos[:, 2] - vel[:, 2] * tau) + lv[2]
     np.clip(vz, -p.max_climb, p.max_climb, out=vz)
@@ -403,7 +429,10 @@ def step(
     acc_cmd[~fresh] = 0.0
     yaw = np.full(m, psi if p.yaw == "course" else math.nan)
     last_cmd = np.where(fresh[:, None], cmd, last_cmd)
-    new_state = replace(st, integral=integral, last_cmd=last_cmd, active=fresh.copy())
+    new_state = replace(
+        st, integral=integral, last_cmd=last_cmd, active=fresh.copy(), vel_bias=bias,
+        vel_expected=expected, last_acc=acc_cmd[:, :2].copy(),
+    )  # fmt: skip
     command = Command(
         vel=vel_cmd,
         acc=acc_cmd,

@@ -482,6 +482,9 @@ _FORMATION = _Section(
         "max_climb": _num(gt=0, unit="m/s"),
         "integrator_limit": _num(ge=0, unit="m·s"),
         "integrator_zone": _num(gt=0, unit="m"),
+        "velocity_integrator": _num(ge=0, le=5, unit="1/s"),
+        "velocity_integrator_limit": _num(ge=0, unit="m/s"),
+        "velocity_lag": _num(gt=0, le=3, unit="s"),
         "course": _Section(
             {
                 "trust_speed": _num(gt=0, unit="m/s"),
@@ -817,7 +820,8 @@ def _formation(top: _Map) -> Formation:
     #: keys read as they are, into the model field of the same name
     same = (
         "max_speed", "max_accel", "approach_accel", "response_time", "max_climb",
-        "integrator_limit", "integrator_zone", "estimate_tau", "course_tau",
+        "integrator_limit", "integrator_zone", "velocity_integrator",
+        "velocity_integrator_limit", "velocity_lag", "estimate_tau", "course_tau",
         "accel_feedforward", "lead_time", "course_rate_window", "yaw", "position_filter",
         "avoid_horizon", "avoid_range", "reassign",
     )  # fmt: skip

@@ -106,6 +106,16 @@ class Formation:
     #: The error is integrated only while the follower is this close to its slot, m
     #: (forming from far away winds nothing up).
     integrator_zone: float = 0.5
+    #: For vehicles without a velocity integrator of their own: the GCS integrates the
+    #: velocity each follower falls short of (its last command less its reported
+    #: velocity) at this rate, 1/s, and adds it to the command (0: off; real
+    #: ArduCopter and PX4 integrate velocity themselves) ...
+    velocity_integrator: float = 0.0
+    #: ... up to this much, m/s (the wind the vehicles are to hold off) ...
+    velocity_integrator_limit: float = 3.5
+    #: ... against what a vehicle whose velocity lags its command by this time constant
+    #: would fly, s (a step's lag is not a shortfall).
+    velocity_lag: float = 0.5
     #: Leader course is trusted above this ground speed, m/s ...
     course_trust_speed: float = 1.0
     #: ... and frozen below this one (hysteresis), m/s.

@@ -360,9 +360,7 @@ def _coasted(track: dict[int, list[tuple[float, ...]]], mission) -> dict:
     lead = mission.leader_vehicle.sysid
     first = np.array(track[lead][0][4:6])
     course = first / np.linalg.norm(first)  # the leader's as the GCS died
-    out["behind"] = {
-        str(k): float(np.min((at(lead) - at(k)) @ course)) for k in ids if k != lead
-    }
+    out["behind"] = {str(k): float(np.min((at(lead) - at(k)) @ course)) for k in ids if k != lead}
     out["closest"] = min(
         float(np.min(np.linalg.norm(at(a) - at(b), axis=1)))
         for i, a in enumerate(ids) for b in ids[i + 1:]

@@ -171,6 +171,52 @@ def test_the_paper_formation_in_wind_gusts_and_noisy_telemetry(direction, seed):
     assert result.summary["formation"]["time_to_form"] is not None
 
 
+def _without_velocity_integrators(on_frame):
+    """An on_frame hook that first takes every vehicle's own velocity integrator away."""
+    done = []
+
+    def hook(sim, station) -> None:
+        if not done:
+            for i, ap in enumerate(sim.autopilots):
+                sim.vehicles.set_control_params(i, replace(ap.control_params, vel_ki_xy=0.0))
+            done.append(True)
+        on_frame(sim, station)
+
+    return hook
+
+
+@pytest.mark.parametrize(("direction", "seed", "gcs_integrates"),
+                         [(0, 0, True), (90, 1, True), (90, 1, False)])  # fmt: skip
+def test_vehicles_without_a_velocity_integrator_in_a_3_m_s_wind(direction, seed, gcs_integrates):
+    """PX4-flavour vehicles (the SIH airframe: drag 1 /s) with their velocity integrator
+    off, in 3 m/s of wind with 0.1 m / 0.05 m/s telemetry noise: each falls 1.1-1.7 m/s
+    short of its command. The law's own integral (0.2 m/s) leaves them 0.8 m off their
+    slots, and they never form; with ``velocity_integrator`` 0.5 /s the GCS learns each
+    one's shortfall: formed within 7 s, straight legs within 0.1 m RMS, turn peak within
+    0.3 m, no two within 0.7 m. Measured over four directions: formed 4.6-5.2 s, first leg
+    0.073-0.087 m, other straight legs 0.039-0.071 m, turn peak 0.09-0.13 m, closest 0.97 m."""
+    env = Environment(
+        wind=Wind(speed=3.0, direction=math.radians(direction)),
+        noise=Noise(position=0.1, velocity=0.05),
+        seed=seed,
+    )
+    gain = 0.5 if gcs_integrates else 0.0
+    mission = _paper_in(env, position_filter=0.6, velocity_integrator=gain)
+    truth = TruthRecorder()
+    fly_offline(mission, flavour="px4", on_frame=_without_velocity_integrators(truth))
+    f = truth.figures(mission)
+    if not gcs_integrates:
+        assert f["time_to_form"] is None, f
+        return
+    assert f["time_to_form"] is not None and f["time_to_form"] <= 7.0, f
+    for p in f["phases"]:
+        if p["label"] in STRAIGHT:
+            assert p["rms"] <= 0.1, p
+        elif p["label"] == "turn":
+            assert p["peak"] <= 0.3, p
+    assert f["min_separation"]["distance"] >= 0.7, f["min_separation"]
+
+
 def test_noisy_positions_no_longer_slide_the_turn_outwards():
     """0.1 m of white position noise alone, no filter: the acceleration limit, tripped cycle
     after cycle by the noise, used to drop the slots' centripetal feedforward and the

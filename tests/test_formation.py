@@ -292,6 +292,68 @@ def test_integrator_resets_when_a_follower_rejoins():
     assert abs(state.integral[0, 0]) > 0.1
 
 
+def fly_lagging_followers(p, shortfall, start_offset=(0.0, 0.0), seconds=30.0, lag=0.5):
+    """Followers that fly their command through a first-order lag of ``lag`` s, short by
+    ``shortfall`` (NED m/s; a wind their own velocity loop cannot hold off without an
+    integrator), behind a leader flying north at 2 m/s; 20 Hz. Returns the last command,
+    the law state and the largest |bias| seen."""
+    rate = 20.0
+    dt = 1.0 / rate
+    lv = np.array([2.0, 0.0, 0.0])
+    pos = on_slots(np.array([0.0, 0.0, -3.0]), 0.0) + np.array([*start_offset, 0.0])
+    vel = np.tile(lv, (len(SLOTS), 1))
+    short = np.array([*shortfall, 0.0])
+    state, biggest, cmd = LawState(), 0.0, None
+    for k in range(int(seconds * rate)):
+        t = k * dt
+        lp = np.array([2.0 * t, 0.0, -3.0])
+        cmd, state = law.step(p, state, Leader(t, lp, lv, 0.0), followers(pos, vel.copy()))
+        if state.vel_bias is not None:
+            biggest = max(biggest, float(np.max(np.hypot(*state.vel_bias.T))))
+        for _ in range(10):  # the vehicles, at 200 Hz
+            vel += (cmd.vel - short - vel) * (dt / 10) / lag
+            pos += vel * dt / 10
+    return cmd, state, biggest
+
+
+def test_the_velocity_integrator_holds_off_a_wind_the_vehicles_cannot():
+    """A vehicle with no velocity integrator of its own falls short of its command by what
+    the wind's drag takes (here 1.5 m/s across): the law's own integral (0.2 m/s at most)
+    leaves it far off its slot; ``velocity_integrator`` learns the shortfall and adds it."""
+    short = (0.0, 1.5)
+    cmd, _, _ = fly_lagging_followers(P, short)
+    assert np.all(np.abs(cmd.error[:, 1]) > 0.5)  # without it: metres... at least 0.5 m
+    on = replace(P, velocity_integrator=0.5)
+    cmd, state, _ = fly_lagging_followers(on, short)
+    assert np.all(np.hypot(*cmd.error.T) < 0.02), cmd.error
+    assert np.allclose(state.vel_bias, short, atol=0.02)
+
+
+def test_the_velocity_integrator_takes_a_vehicles_lag_for_no_shortfall():
+    """Closing 3 m on its slot, a vehicle lags its command as ``velocity_lag`` says: that is
+    not a shortfall, and nothing is learnt (a step's lag integrated would be an overshoot)."""
+    on = replace(P, velocity_integrator=0.5)
+    cmd, _, biggest = fly_lagging_followers(on, (0.0, 0.0), start_offset=(-3.0, 2.0))
+    assert biggest < 0.05, biggest
+    assert np.all(np.hypot(*cmd.error.T) < 0.01)
+
+
+def test_the_velocity_integrator_is_bounded_and_starts_afresh_on_rejoining():
+    on = replace(P, velocity_integrator=2.0, velocity_integrator_limit=1.0)
+    _, state, biggest = fly_lagging_followers(on, (3.0, 4.0), seconds=20.0)
+    assert biggest <= 1.0 + 1e-9
+    assert np.allclose(np.hypot(*state.vel_bias.T), 1.0)
+    t = state.t + 0.05
+    lp = np.array([2.0 * t, 0.0, -3.0])
+    pos = on_slots(lp, 0.0)
+    gone = Followers(pos, np.zeros((4, 3)), SLOTS, np.array([True, False, True, True]))
+    _, state = law.step(on, state, Leader(t, lp, np.array([2.0, 0, 0]), 0.0), gone)
+    _, state = law.step(on, state, Leader(t + 0.05, lp, np.array([2.0, 0, 0]), 0.0),
+                        followers(pos))  # fmt: skip
+    assert np.allclose(state.vel_bias[1], 0.0)
+    assert np.allclose(np.hypot(*state.vel_bias[0]), 1.0)
+
+
 def test_course_is_frozen_at_low_speed_with_hysteresis():
     P = FREE
     lp = np.array([0.0, 0.0, -3.0])

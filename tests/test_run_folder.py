@@ -27,7 +27,10 @@ FILES = ("gcs.tlog", "telemetry.csv", "metrics.json", "report.md", *PLOTS)
 
 def run(*args, timeout=180.0):
     proc = subprocess.run(
-        [sys.executable, *args], cwd=ROOT, capture_output=True, text=True,
+        [sys.executable, *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
         timeout=stretch(timeout),
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -44,8 +47,16 @@ def offline_run(tmp_path_factory):
 @pytest.fixture(scope="module")
 def udp_run(tmp_path_factory):
     runs = tmp_path_factory.mktemp("runs")
-    proc = run("-m", "flights.demo", "--mission", str(SHORT), "--speedup", f"{live(8):g}",
-               "--runs", str(runs))
+    proc = run(
+        "-m",
+        "flights.demo",
+        "--mission",
+        str(SHORT),
+        "--speedup",
+        f"{live(8):g}",
+        "--runs",
+        str(runs),
+    )
     return (runs / "latest").resolve(), proc
 
 
