@@ -20,7 +20,7 @@ import struct
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -398,6 +398,19 @@ def payload_of(msg: Message) -> bytes:
     return payload.rstrip(b"\0") or b"\0"
 
 
+class Packed(NamedTuple):
+    """A message already packed: its pymavlink class and its payload as the class's
+    ``unpacker`` packs it (untrimmed). What a stream producer hands ``FrameEncoder``
+    instead of a message object, which costs more to build than to send."""
+
+    kind: type[Message]
+    payload: bytes
+
+    def message(self) -> Message:
+        """The same message as a pymavlink object."""
+        return self.kind(*self.kind.unpacker.unpack(self.payload))
+
+
 class FrameEncoder:
     """Packs messages as MAVLink 2 frames from one (sysid, compid), with its own sequence;
     signed when given a Signing.
@@ -416,19 +429,26 @@ class FrameEncoder:
             self._mav.signing.link_id = signing.link_id
             self._mav.signing.sign_outgoing = True
 
-    def encode(self, msg: Message) -> bytes:
+    def encode(self, msg: Message | Packed) -> bytes:
         seq = self._mav.seq
         if self.signing is not None:
+            if isinstance(msg, Packed):
+                msg = msg.message()
             self._mav.signing.timestamp = self.signing.next_timestamp()
             frame = bytes(msg.pack(self._mav))
         else:
-            payload = payload_of(msg)
-            msg_id = type(msg).id  # not msg.id: STATUSTEXT has a field of that name
+            if isinstance(msg, Packed):
+                kind = msg.kind
+                payload = msg.payload.rstrip(b"\0") or b"\0"
+            else:
+                kind = type(msg)  # not msg.id: STATUSTEXT has a field of that name
+                payload = payload_of(msg)
+            msg_id = kind.id
             head = _HEADER_V2.pack(
                 STX_V2, len(payload), 0, 0, seq, self.sysid, self.compid, msg_id & 0xFFFF,
                 msg_id >> 16,
             )  # fmt: skip
-            crc = x25_crc(head[1:] + payload + bytes((msg.crc_extra,)))
+            crc = x25_crc(head[1:] + payload + bytes((kind.crc_extra,)))
             frame = head + payload + crc.to_bytes(2, "little")
         self._mav.seq = (seq + 1) % 256
         return frame

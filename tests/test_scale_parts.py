@@ -54,6 +54,28 @@ def test_frames_are_byte_for_byte_pymavlinks():
             theirs.seq = (theirs.seq + 1) % 256
 
 
+def test_packed_payloads_frame_as_their_messages_do_signed_or_not():
+    """A stream producer's Packed payload (the simulator's 25 Hz streams) is framed byte for
+    byte as its message object is, and signed the same way."""
+    rnd = random.Random(3)
+    kinds = (
+        mavlink.MAVLink_attitude_message,
+        mavlink.MAVLink_local_position_ned_message,
+        mavlink.MAVLink_global_position_int_message,
+    )
+    for signing in (None, wire.Signing(bytes(range(32)))):
+        packed_enc, plain_enc = FrameEncoder(3, 1, signing), FrameEncoder(3, 1, signing)
+        for _ in range(300):  # the sequence wraps round
+            msg = _random_message(rnd.choice(kinds), rnd)
+            values = (getattr(msg, f) for f in msg.ordered_fieldnames)
+            packed = wire.Packed(type(msg), type(msg).unpacker.pack(*values))
+            a, b = packed_enc.encode(packed), plain_enc.encode(msg)
+            if signing is None:
+                assert a == b
+            else:  # the same but for the signature's timestamp (and so the signature)
+                assert a[:-13] == b[:-13] and len(a) == len(b)
+
+
 def test_number_only_frames_decode_as_pymavlink_decodes_them():
     rnd = random.Random(2)
     encoder, theirs = FrameEncoder(9, 2), mavlink.MAVLink(None)

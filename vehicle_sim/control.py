@@ -196,6 +196,14 @@ def control_step(state, sp, mode, memory, c, qp, mixer, dt, throttle):
     c_r, omega_b = qp[6], qp[7]
     omega_max = c_r + omega_b
     n = state.shape[0]
+    # scratch rows, reused by every vehicle (an allocation per vehicle per step costs
+    # about as much as its physics at 250 vehicles)
+    vdes = np.empty(3)
+    aff = np.empty(3)
+    acmd = np.empty(3)
+    urp = np.empty(4)
+    uy = np.empty(4)
+    u = np.empty(4)
     for i in range(n):
         s = state[i]
         ci = c[i]
@@ -229,8 +237,6 @@ def control_step(state, sp, mode, memory, c, qp, mixer, dt, throttle):
             continue
 
         # ---- reference and position loops -> desired velocity, accel feedforward
-        vdes = np.empty(3)
-        aff = np.empty(3)
         if md & POS_XY != 0:
             ex = sp[i, 0] - s[0]
             ey = sp[i, 1] - s[1]
@@ -279,7 +285,6 @@ def control_step(state, sp, mode, memory, c, qp, mixer, dt, throttle):
             aff[2] = mem[5]
 
         # ---- velocity PID -> acceleration command (world NED)
-        acmd = np.empty(3)
         imax = ci[C_VEL_I_MAX]
         for k in range(3):
             e = vdes[k] - s[3 + k]
@@ -392,8 +397,6 @@ def control_step(state, sp, mode, memory, c, qp, mixer, dt, throttle):
         u_min = (max(c_r * ci[C_IDLE] + omega_b, 0.0)) ** 2
         u_max = omega_max * omega_max
         span = u_max - u_min
-        urp = np.empty(4)
-        uy = np.empty(4)
         for k in range(4):
             urp[k] = mx[k, 1] * tx + mx[k, 2] * ty
             uy[k] = mx[k, 3] * tz
@@ -413,7 +416,6 @@ def control_step(state, sp, mode, memory, c, qp, mixer, dt, throttle):
             if hi - lo <= span:
                 break
             scale_y = scale_y * 0.5 if scale_y > 0.1 else 0.0
-        u = np.empty(4)
         lo = 1e30
         hi = -1e30
         for k in range(4):

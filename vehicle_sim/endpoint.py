@@ -26,7 +26,7 @@ import numpy as np
 from mission import geo
 from mission.connection import Connection
 from mission.geo import Geodetic
-from mission.wire import Counters, FrameDecoder, FrameEncoder, Message, Signing, mavlink
+from mission.wire import Counters, FrameDecoder, FrameEncoder, Message, Packed, Signing, mavlink
 from vehicle_sim.autopilot import (
     ACCEPTED,
     DENIED,
@@ -42,6 +42,9 @@ from vehicle_sim.autopilot import (
 from vehicle_sim.environment import TelemetryNoise
 
 COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
+_ATTITUDE = mavlink.MAVLink_attitude_message
+_LOCAL = mavlink.MAVLink_local_position_ned_message
+_GLOBAL = mavlink.MAVLink_global_position_int_message
 _FORCE_DISARM = 21196
 
 # ArduPilot REQUEST_DATA_STREAM groups -> the messages of ours they contain
@@ -148,9 +151,9 @@ class Endpoint:
         # The vehicle's state row as a list, taken once per poll (None: read it afresh).
         self._snap: list[float] | None = None
         self._plane = geo.TangentPlane(reference)
-        self._pending: list[Message] = []
+        self._pending: list[Message | Packed] = []
         self._recent: list[_RecentCommand] = []
-        self._producers: dict[int, Callable[[float], Message | None]] = {
+        self._producers: dict[int, Callable[[float], Message | Packed | None]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
@@ -266,7 +269,7 @@ class Endpoint:
         comp = getattr(msg, "target_component", 0)
         return comp in (0, COMPONENT)
 
-    def _queue(self, msg: Message) -> None:
+    def _queue(self, msg: Message | Packed) -> None:
         self._pending.append(msg)
 
     def _queue_produced(self, msg_id: int, t: float) -> bool:
@@ -341,25 +344,27 @@ class Endpoint:
             return self._snap
         return self.ap.v.state[self.ap.i].tolist()
 
-    def _attitude(self, t: float) -> Message:
+    # the streams of 25 Hz are packed straight into payloads (mission.wire.Packed)
+    def _attitude(self, t: float) -> Packed:
         s = self._state()
         roll, pitch, yaw = euler_of(*s[6:10])
-        return mavlink.MAVLink_attitude_message(self._ms(t), roll, pitch, yaw, *s[10:13])
+        return Packed(_ATTITUDE, _ATTITUDE.unpacker.pack(self._ms(t), roll, pitch, yaw, *s[10:13]))
 
-    def _local_position(self, t: float) -> Message | None:
+    def _local_position(self, t: float) -> Packed | None:
         if not self.ap.estimate_ready:
             return None
         s = self._state()
         ox, oy, oz = self.ap.origin.tolist()
-        return mavlink.MAVLink_local_position_ned_message(
+        payload = _LOCAL.unpacker.pack(
             self._ms(t), s[0] - ox, s[1] - oy, s[2] - oz, s[3], s[4], s[5]
         )
+        return Packed(_LOCAL, payload)
 
     def _geodetic(self, world: np.ndarray | list[float]) -> Geodetic:
         """Geodetic point of a world NED position (geo.geodetic_of, in scalar math)."""
         return Geodetic(*self._plane.geodetic(float(world[0]), float(world[1]), float(world[2])))
 
-    def _global_position(self, t: float) -> Message | None:
+    def _global_position(self, t: float) -> Packed | None:
         if not self.ap.estimate_ready:
             return None
         # the arithmetic of _geodetic(...).to_mavlink() and euler_of, inlined: this is
@@ -367,7 +372,7 @@ class Endpoint:
         x, y, z, vx, vy, vz, w, qx, qy, qz = self._state()[:10]
         lat, lon, alt = self._plane.geodetic(x, y, z)
         yaw = math.atan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-        return mavlink.MAVLink_global_position_int_message(
+        payload = _GLOBAL.unpacker.pack(
             self._ms(t),
             round(lat * 1e7),
             round(lon * 1e7),
@@ -378,6 +383,7 @@ class Endpoint:
             min(max(round(vz * 100.0), -32768), 32767),
             round(math.degrees(yaw) % 360.0 * 100.0) % 36000,
         )
+        return Packed(_GLOBAL, payload)
 
     def _gps_raw(self, t: float) -> Message:
         ap = self.ap
