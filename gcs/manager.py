@@ -363,7 +363,7 @@ class Manager:
             brake=f.approach_accel,
         )
         self._leader_cmd = np.full(3, math.nan)  # last velocity sent to a scripted leader
-        self._leader_correction = np.zeros(3)  # the part of it off its script's velocity
+        self._leader_climb = 0.0  # m/s (NED down), sent it on top of its script's velocity
         self._leader_start: np.ndarray | None = None  # its local position at formation start
         self._follower_out: dict[int, Message] = {}
         self._params_out: list[Outgoing] = []  # PARAM_SETs of this tick
@@ -670,7 +670,7 @@ class Manager:
         t_rel = self._t_rel(now)
         c = self.profile.at(t_rel)
         rate, rate_acc = self.profile.smoothed_course_rate(t_rel, self.params.course_rate_window)
-        vel = np.array([c.vel[0], c.vel[1], 0.0]) + self._leader_correction
+        vel = np.array([c.vel[0], c.vel[1], self._leader_climb])
         return formation.LeaderPlan(vel, np.array([c.acc[0], c.acc[1], 0.0]), rate, rate_acc)
 
     def _record_cycle(
@@ -1018,8 +1018,8 @@ class Manager:
         if not setpoint_due:
             return out
         ms = self._ms(now)
+        self._leader_climb = 0.0  # unless the leader is flown by velocity below
         if self.paused_since is not None:  # the operator's hold: nobody moves
-            self._leader_correction = np.zeros(3)
             if not self.external_leader and leader.sysid not in self.operator_landed:
                 out.append((leader.sysid, ap.velocity_setpoint(leader.sysid, ms, np.zeros(3))))
             return out + self._hold_followers(now)
@@ -1037,15 +1037,13 @@ class Manager:
             acc = np.array([c.acc[0], c.acc[1], 0.0])
             acc = drag.feedforward(acc, vel, self._drag(leader))
             if self._dialect(leader).holds_path:
-                self._leader_correction = self._climb(leader, now, pos)
-                vel = vel + self._leader_correction
+                self._leader_climb = self._climb(leader, now, pos)
+                vel[2] += self._leader_climb
                 setpoint = ap.velocity_setpoint(leader.sysid, ms, vel, acc, hold_yaw=False)
             else:
                 setpoint = ap.trajectory_setpoint(leader.sysid, ms, pos, vel, acc)
             out.append((leader.sysid, setpoint))
             self._leader_cmd = vel
-        else:
-            self._leader_correction = np.zeros(3)  # not flown by this GCS (any more)
         why = self._out_of_hand(leader, now)
         if why == "stale" and self._may_coast(leader, now):
             if not self._leader_stale:
@@ -1068,23 +1066,22 @@ class Manager:
             out += [(sysid, msg) for sysid, msg in self._follower_out.items()]
         return out
 
-    def _climb(self, leader: VehicleState, now: float, pos: np.ndarray) -> np.ndarray:
+    def _climb(self, leader: VehicleState, now: float, pos: np.ndarray) -> float:
         """The vertical velocity a scripted leader flown by velocity gets to hold the
-        script's altitude (local NED m/s, as a 3-vector): LEADER_ALTITUDE_GAIN x its height
-        off ``pos``'s (its sample brought to ``now``), at most LEADER_CLIMB_MAX; none while
-        its telemetry is stale.
+        script's altitude (local NED down, m/s): LEADER_ALTITUDE_GAIN x its height off
+        ``pos``'s (its sample brought to ``now``), at most LEADER_CLIMB_MAX; none while its
+        telemetry is stale.
 
         Across the ground none: ArduCopter integrates the velocity into a position target
         of its own, so it flies the script's path from where it is. A correction from the
         GCS as well, on positions that come late and noisy, flew the formation worse in
         gusts (turn peak 0.15 m against 0.11) and chased the lag of every start from a
         hover."""
-        climb = np.zeros(3)
-        if leader.local_pos is not None and leader.fresh(now, self.gcs.stale_timeout):
-            down = leader.local_pos[2] + leader.local_vel[2] * _age(leader, now)
-            gain = LEADER_ALTITUDE_GAIN * (pos[2] - down)
-            climb[2] = min(max(gain, -LEADER_CLIMB_MAX), LEADER_CLIMB_MAX)
-        return climb
+        if leader.local_pos is None or not leader.fresh(now, self.gcs.stale_timeout):
+            return 0.0
+        down = leader.local_pos[2] + leader.local_vel[2] * _age(leader, now)
+        gain = LEADER_ALTITUDE_GAIN * (pos[2] - down)
+        return min(max(float(gain), -LEADER_CLIMB_MAX), LEADER_CLIMB_MAX)
 
     def _bring_back(self, now: float, setpoint_due: bool) -> list[Outgoing]:
         """A follower that rebooted in flight (its time went back: on the ground, disarmed,
@@ -1248,7 +1245,6 @@ class Manager:
                 self._leader_start[:2] -= self.profile.path(self._t_rel(now))
                 self._leader_start[2] = z
             self.paused_since = None
-            self._leader_correction = np.zeros(3)  # its path moved: none is known yet
             self.law_state = formation.LawState()
             done.append(f"the formation, after {held_for:.1f} s")
         if not done:

@@ -28,7 +28,12 @@ untouched, and so do the paper's followers as they form (they pass 1 m apart).
 A filtered command that lost more than half its speed along the way asked for is
 offered half the loss again to its right (and filtered once more): two followers
 meeting head on both sidestep to their right and pass, and one blocked by a vehicle
-hovering in its way goes round it, instead of waiting nose to nose.
+hovering in its way goes round it, instead of waiting nose to nose. Followers still stuck
+against each other (their filtered commands under a quarter of the speed asked for: a
+ring crossing through its centre closes in to a circle at the separation, each sidestep
+blocked by the next) back off from those of them numbered before it at 0.3 m/s, kept
+from every vehicle in range (not only those on its first course), so the first goes on
+and the ring opens one by one.
 
 **Assignment**: which follower flies which slot, chosen to minimise the sum of
 horizontal distances (``scipy.optimize.linear_sum_assignment``): at assembly, and
@@ -56,6 +61,11 @@ MANY = 48
 BLOCKED = 0.5
 #: ... and is offered this fraction of the loss again, to its right.
 GIVE_BACK = 0.5
+#: A filtered command below this fraction of the speed asked for is stuck ...
+STUCK = 0.25
+#: ... and followers stuck against each other back off from the first of them this fast,
+#: m/s.
+GIVE_WAY_SPEED = 0.3
 
 
 @dataclass(frozen=True)
@@ -136,14 +146,14 @@ def filter_commands(
             _closest(rel[maybe], mine[maybe], my_time[maybe], theirs[maybe], their_time[maybe], h)
             < d_s
         )
+    every = ks, js, dist, rel  # in range: what backing off (below) is kept from
     ks, js, dist, rel = ks[course], js[course], dist[course], rel[course]
+    stuck = np.zeros(m, dtype=bool)
+    stuck_on: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # the others, their normals
     for k in np.unique(ks):
         pair = ks == k
         j = js[pair]
-        normals = -rel[pair] / dist[pair, None]  # from each other to i
-        allowed = _stop_speed(dist[pair] - d_s, limits.reaction, limits.brake)
-        share = np.where(commanded[j], 0.5, 1.0)
-        bounds = np.einsum("ij,ij->i", normals, vel[j, :2]) - share * allowed
+        normals, bounds = _pair_limits(j, dist[pair], rel[pair], vel, commanded, limits)
         safe = _closest_feasible(cmd[k], normals, bounds)
         speed = math.hypot(cmd[k, 0], cmd[k, 1])
         if speed > 1e-9:
@@ -156,10 +166,51 @@ def filter_commands(
                 worst = min(float(np.min(normals @ safe - bounds)), 0.0)
                 if float(np.min(normals @ aside - bounds)) >= worst - 1e-12:
                     safe = aside
+            # stuck: it can get on neither forward nor aside
+            stuck[k] = math.hypot(safe[0], safe[1]) < STUCK * speed
+        stuck_on[k] = (j, normals)
         if not np.allclose(safe, cmd[k], atol=1e-9):
             out[k] = safe
             changed[k] = True
+    # a deadlock (a ring of followers crossing through its centre stops nose to nose, each
+    # stuck against the next): each backs off from those of them numbered before it, so
+    # the first goes on and the ring opens one by one
+    k_of = np.full(len(pos), -1)
+    k_of[rows] = np.arange(m)
+    for k in np.flatnonzero(stuck):
+        j, normals = stuck_on[k]
+        first = k_of[j]
+        before = (first >= 0) & (first < k) & stuck[np.maximum(first, 0)]
+        if not before.any():
+            continue
+        away = normals[before].sum(axis=0)
+        size = math.hypot(away[0], away[1])
+        if size < 1e-9:
+            continue
+        pair = every[0] == k
+        n_all, bounds = _pair_limits(
+            every[1][pair], every[2][pair], every[3][pair], vel, commanded, limits
+        )
+        out[k] = _closest_feasible(GIVE_WAY_SPEED * away / size, n_all, bounds)
+        changed[k] = True
     return Filtered(out, changed, nearest)
+
+
+def _pair_limits(
+    j: np.ndarray,
+    dist: np.ndarray,
+    rel: np.ndarray,
+    vel: np.ndarray,
+    commanded: np.ndarray,
+    limits: Limits,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One follower's limits against the vehicles ``j`` (P,) at ``dist`` (P,) m and offset
+    ``rel`` (P, 2) from it: rows n (unit, from each to it) and b with n · v ≥ b for its
+    velocity v (see the module doc)."""
+    normals = -rel / dist[:, None]
+    allowed = _stop_speed(dist - limits.separation, limits.reaction, limits.brake)
+    share = np.where(commanded[j], 0.5, 1.0)
+    return normals, np.einsum("ij,ij->i", normals, vel[j, :2]) - share * allowed
 
 
 def _neighbours(

@@ -5,6 +5,7 @@ simulated clock: sequencing per flavour, the paper's figures, and the
 failsafes (leader stale, follower drop-out, shutdown, missing vehicle).
 """
 
+import copy
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -544,6 +545,37 @@ def test_when_the_gcs_dies_every_vehicle_stops_alike_and_no_follower_overruns_th
     every = np.arange(pos.shape[1])
     gaps[:, every, every] = np.inf
     assert gaps.min() >= 0.7, gaps.min()
+
+
+def test_a_scripted_leader_flown_by_velocity_is_held_to_its_scripts_altitude():
+    """ArduCopter's scripted leader is flown by velocity, its altitude held by the GCS: 1/s
+    on its height off the script's (its sample brought to now), at most 0.5 m/s either
+    way, and none while its telemetry is stale (Manager._climb)."""
+    got = {}
+
+    def stop_when(sim, station):
+        m = station.manager
+        if m.formation_start is not None and sim.t > m.formation_start + 2.0:
+            got["manager"] = m
+            return True
+        return False
+
+    fly_offline(short(seconds=10.0), stop_when=stop_when)
+    m = got["manager"]
+    leader = copy.copy(m.fleet.leader)
+    leader.local_vel = np.zeros(3)
+    now = leader.sample_at
+    script = np.array([0.0, 0.0, -3.0])  # the script's point now, local NED
+    for down, climb in ((-3.0, 0.0), (-2.8, -0.2), (-1.0, -0.5), (-3.3, 0.3), (-6.0, 0.5)):
+        leader.local_pos = np.array([0.0, 0.0, down])
+        assert m._climb(leader, now, script) == pytest.approx(climb), down
+    leader.local_vel = np.array([0.0, 0.0, 0.4])  # sinking: where it is by now counts
+    leader.local_pos = np.array([0.0, 0.0, -3.0])
+    later = now + 0.25
+    assert m._climb(leader, later, script) == pytest.approx(-0.1)  # 0.4 m/s x 0.25 s
+    leader.local_vel = np.zeros(3)
+    leader.local_pos = np.array([0.0, 0.0, -1.0])
+    assert m._climb(leader, now + m.gcs.stale_timeout + 0.1, script) == 0.0  # stale: none
 
 
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])

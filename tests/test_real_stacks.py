@@ -184,7 +184,7 @@ def test_px4_sih_flies_the_paper_formation(tmp_path, ramp):
 def test_arducopter_sitl_keeps_every_two_vehicles_apart(tmp_path, name):
     """tests/test_avoidance.py's missions on real vehicles, every figure from the tlog.
     Measured: the reversal 1.44-1.45 m apart at closest, formed again (0.02 m RMS) as
-    the leader slows; the crossing 0.80-0.83 m, formed in 9.8-11.0 s; the figure-eight
+    the leader slows; the crossing 0.80-0.84 m, formed in 9.8-11.0 s; the figure-eight
     1.90 m, the filter idle, 0.07-0.09 m RMS in the loops."""
     flight = fly(tmp_path / "flight", "arducopter-sitl", ROOT / "mission" / f"{name}.yaml", 4)
     f, avoidance = flight.figures, flight.summary["avoidance"]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -226,5 +227,21 @@ def test_the_papers_followers_swapping_sides_keep_apart():
     goals = [[-1, -1, -3], [-2, -2, -3], [-1, 1, -3], [-2, 2, -3]]
     for lag in (0.3, 0.6):
         miss, closest = fly_point_masses(start, goals, seconds=25.0, lag=lag)
+        assert closest >= 0.7, (lag, closest)
+        assert np.all(miss < 0.1), (lag, miss)
+
+
+@pytest.mark.parametrize(("count", "radius"), [(6, 2.0), (8, 2.0), (8, 4.0), (12, 4.0)])
+def test_a_ring_of_followers_crossing_through_its_centre_does_not_deadlock(count, radius):
+    """Followers on a circle, each bound for the point opposite: every way goes through the
+    centre. They used to close in to a ring at the separation and stop there nose to nose,
+    each stuck against the next (its sidestep to the right blocked by its neighbour); now
+    each backs off from those stuck against it numbered before it, and they pass through
+    one by one."""
+    ang = 2.0 * math.pi * np.arange(count) / count
+    ring = np.column_stack([radius * np.cos(ang), radius * np.sin(ang), np.full(count, -3.0)])
+    start = [[30.0, 30.0, -3.0], *ring.tolist()]  # the leader far away
+    for lag in (0.3, 0.6):
+        miss, closest = fly_point_masses(start, (-ring).tolist(), seconds=40.0, lag=lag)
         assert closest >= 0.7, (lag, closest)
         assert np.all(miss < 0.1), (lag, miss)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import GCS_COMPID, GCS_SYSID, NAN, PYTHON, ROOT, SimProcess, start_sim
+from pace import live, stretch
 
 from mission import geo
 from mission.geo import Geodetic
@@ -114,6 +115,7 @@ def launch(sims: list[SimProcess], *args: str, count: int = 1) -> SimProcess:
 
 # ---- links --------------------------------------------------------------------------------------
 def test_udpout_sends_to_the_gcs_and_answers_it(flavour, gcs, sims):
+    speed = live(10)
     launch(
         sims,
         "--flavour",
@@ -121,7 +123,7 @@ def test_udpout_sends_to_the_gcs_and_answers_it(flavour, gcs, sims):
         "--connect",
         f"udpout:127.0.0.1:{gcs.port}",
         "--speedup",
-        "10",
+        f"{speed:g}",
         "--estimate-delay",
         "1",
     )
@@ -136,8 +138,8 @@ def test_udpout_sends_to_the_gcs_and_answers_it(flavour, gcs, sims):
     wall = time.monotonic() - wall0
     boot = np.array([m.time_boot_ms for m, _ in got]) / 1000.0
     assert np.allclose(np.diff(boot[1:]), 0.1, atol=1e-3), "exact 10 Hz on the vehicle's clock"
-    # --speedup 10: 4 s of simulation in well under 4 s of wall time
-    assert boot[-1] - boot[0] > 3.5 and wall < 2.0
+    # 4 s of simulation in 4 / speed s of wall time (twice that at most)
+    assert boot[-1] - boot[0] > 3.5 and wall < 2.0 * 4.0 / speed
 
 
 def test_udpin_listens_and_answers_whoever_talks_to_it(flavour, gcs, sims):
@@ -248,7 +250,7 @@ def test_signals_stop_it_cleanly_and_quickly(sig, gcs, sims):
     wall0 = time.monotonic()
     code, out, err = sim.stop(sig)
     assert code == 0, err
-    assert time.monotonic() - wall0 < 3.0
+    assert time.monotonic() - wall0 < stretch(3.0)
     assert "stopped at t =" in out
     assert "Traceback" not in err
 
