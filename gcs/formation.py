@@ -27,7 +27,8 @@ slot (forward, right) of follower i (DESIGN.md, "The formation law"):
    for vehicles with no velocity integrator of their own) each follower's velocity
    shortfall, NED, integrated against a first-order model of its response
    (``velocity_lag``, the acceleration fed forward) and added to the command, bounded,
-   frozen while a limit holds the command; the acceleration limit only shapes
+   frozen while the speed limit holds the command or another filter overrides it
+   (:func:`overridden`); the acceleration limit only shapes
    the command (noisy positions trip it cycle after cycle: it must not also drop the
    acceleration feedforward and the integral, which let the followers slide outwards
    in a turn);
@@ -287,6 +288,19 @@ def _update_course(
     )
 
 
+def overridden(st: LawState, before: LawState, which: np.ndarray, vel: np.ndarray) -> LawState:
+    """The state after a step (``st``; ``before`` it) whose commands to the followers
+    ``which`` (M,) were overridden after the law (the safety filter, gcs/safety.py): they
+    fly another command, so their velocity integrator learns nothing from the step and its
+    model of them starts again from their velocity ``vel`` (M, 3) NED."""
+    if st.vel_bias is None or st.vel_expected is None or not np.any(which):
+        return st
+    bias, expected = st.vel_bias.copy(), st.vel_expected.copy()
+    bias[which] = 0.0 if before.vel_bias is None else before.vel_bias[which]
+    expected[which] = vel[which, :2]
+    return replace(st, vel_bias=bias, vel_expected=expected)
+
+
 def step(
     p: Formation,
     st: LawState,
@@ -344,11 +358,12 @@ def step(
     if p.velocity_integrator > 0.0 and dt > 0:
         # the velocity the follower fell short of: what the law's last command (without
         # this integrator's own part) should have brought by now, through a lag of
-        # velocity_lag, against its report
+        # velocity_lag, against its report; a long gap takes no more than the whole of it
         last_acc = np.zeros((m, 2)) if st.last_acc is None else st.last_acc
         lag = dt / (p.velocity_lag + dt)
         expected += last_acc * dt + lag * (last_cmd - bias - expected)
-        bias_trial = bias + p.velocity_integrator * dt * (expected - vel[:, :2])
+        gain = 1.0 - math.exp(-p.velocity_integrator * dt)
+        bias_trial = bias + gain * (expected - vel[:, :2])
         norm = np.hypot(bias_trial[:, 0], bias_trial[:, 1])
         big = norm > p.velocity_integrator_limit
         bias_trial[big] *= (p.velocity_integrator_limit / norm[big])[:, None]
@@ -396,7 +411,9 @@ def step(
     cap = np.sqrt((a * tau_r) ** 2 + 2.0 * a * dist) - a * tau_r
     capped = size > cap
     correction[capped] *= (cap[capped] / size[capped])[:, None]
-    cmd = correction @ r.T + ff + bias_trial
+    cmd = correction @ r.T + ff
+    if p.velocity_integrator > 0.0:
+        cmd += bias_trial
 
     # saturation: speed, then acceleration (rate of change of the command)
     speed = np.linalg.norm(cmd, axis=1)
@@ -410,9 +427,7 @@ def step(
         cmd[fast] = last_cmd[fast] + change[fast] * (limit / step_norm[fast])[:, None]
     # anti-windup: no integration while the speed limit holds the command
     integral = np.where((over | ~fresh)[:, None], integral, trial)
-    if dt > 0:
-        # nor while the acceleration limit does (the vehicle is meant to lag)
-        bias = np.where((over | fast | ~fresh)[:, None], bias, bias_trial)
+    bias = np.where((over | ~fresh)[:, None], bias, bias_trial)
 
     vz = p.vertical_kp * (aim[:, 2] - pos[:, 2] - vel[:, 2] * tau) + lv[2]
     np.clip(vz, -p.max_climb, p.max_climb, out=vz)

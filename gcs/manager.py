@@ -559,14 +559,19 @@ class Manager:
                 _age(leader, now),
             )
         slots = self._assigned_slots(pos, coast)
+        before = self.law_state
         cmd, self.law_state = formation.step(
             self.params,
-            self.law_state,
+            before,
             coast,
             formation.Followers(pos, vel, slots, fresh),
             self._plan(now),
         )
-        cmd = self._keep_apart(cmd, pos, vel, coast)
+        safe = self._keep_apart(cmd, pos, vel, coast)
+        if safe is not cmd:
+            changed = np.any(safe.vel[:, :2] != cmd.vel[:, :2], axis=1)
+            self.law_state = formation.overridden(self.law_state, before, changed, vel)
+            cmd = safe
         self.last_command = cmd
         # a saturated command carries no acceleration: no drag to hold either
         held = cmd.valid & ~cmd.saturated

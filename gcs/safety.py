@@ -29,7 +29,8 @@ A filtered command that lost more than half its speed along the way asked for is
 offered half the loss again to its right (and filtered once more): two followers
 meeting head on both sidestep to their right and pass, and one blocked by a vehicle
 hovering in its way goes round it, instead of waiting nose to nose. Followers still stuck
-against each other (their filtered commands under a quarter of the speed asked for: a
+against each other (their filtered commands under a quarter of the speed asked for, of
+0.3 m/s or more: a
 ring crossing through its centre closes in to a circle at the separation, each sidestep
 blocked by the next) back off from those of them numbered before it at 0.3 m/s, kept
 from every vehicle in range (not only those on its first course), so the first goes on
@@ -166,8 +167,9 @@ def filter_commands(
                 worst = min(float(np.min(normals @ safe - bounds)), 0.0)
                 if float(np.min(normals @ aside - bounds)) >= worst - 1e-12:
                     safe = aside
-            # stuck: it can get on neither forward nor aside
-            stuck[k] = math.hypot(safe[0], safe[1]) < STUCK * speed
+            # stuck: it can get on neither forward nor aside (asking for more than backing
+            # off would give)
+            stuck[k] = speed >= GIVE_WAY_SPEED and math.hypot(*safe) < STUCK * speed
         stuck_on[k] = (j, normals)
         if not np.allclose(safe, cmd[k], atol=1e-9):
             out[k] = safe
@@ -191,8 +193,14 @@ def filter_commands(
         n_all, bounds = _pair_limits(
             every[1][pair], every[2][pair], every[3][pair], vel, commanded, limits
         )
-        out[k] = _closest_feasible(GIVE_WAY_SPEED * away / size, n_all, bounds)
-        changed[k] = True
+        back = _closest_feasible(GIVE_WAY_SPEED * away / size, n_all, bounds)
+        # boxed in, backing off must not break the limits worse than staying
+        if (
+            float(np.min(n_all @ back - bounds))
+            >= min(float(np.min(n_all @ out[k] - bounds)), 0.0) - 1e-12
+        ):
+            out[k] = back
+            changed[k] = True
     return Filtered(out, changed, nearest)
 
 

@@ -107,9 +107,10 @@ class Formation:
     #: (forming from far away winds nothing up).
     integrator_zone: float = 0.5
     #: For vehicles without a velocity integrator of their own: the GCS integrates the
-    #: velocity each follower falls short of (its last command less its reported
-    #: velocity) at this rate, 1/s, and adds it to the command (0: off; real
-    #: ArduCopter and PX4 integrate velocity themselves) ...
+    #: velocity each follower falls short of (what its last command, less this part,
+    #: should have brought by now through ``velocity_lag``, against its reported
+    #: velocity) at this rate, 1/s, and adds it to the command (0: off; real ArduCopter
+    #: and PX4 integrate velocity themselves) ...
     velocity_integrator: float = 0.0
     #: ... up to this much, m/s (the wind the vehicles are to hold off) ...
     velocity_integrator_limit: float = 3.5

@@ -407,8 +407,10 @@ class Packed(NamedTuple):
     payload: bytes
 
     def message(self) -> Message:
-        """The same message as a pymavlink object."""
-        return self.kind(*self.kind.unpacker.unpack(self.payload))
+        """The same message as a pymavlink object (a message of scalar fields, as the
+        streams packed this way are; the payload is in wire order)."""
+        values = self.kind.unpacker.unpack(self.payload)
+        return self.kind(**dict(zip(self.kind.ordered_fieldnames, values, strict=True)))
 
 
 class FrameEncoder:

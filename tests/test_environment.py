@@ -193,8 +193,8 @@ def test_vehicles_without_a_velocity_integrator_in_a_3_m_s_wind(direction, seed,
     short of its command. The law's own integral (0.2 m/s) leaves them 0.8 m off their
     slots, and they never form; with ``velocity_integrator`` 0.5 /s the GCS learns each
     one's shortfall: formed within 7 s, straight legs within 0.1 m RMS, turn peak within
-    0.3 m, no two within 0.7 m. Measured over four directions: formed 4.6-5.2 s, first leg
-    0.073-0.087 m, other straight legs 0.039-0.071 m, turn peak 0.09-0.13 m, closest 0.97 m."""
+    0.3 m, no two within 0.7 m. Measured over four directions: formed 4.6-5.0 s, straight
+    legs 0.038-0.088 m (the first the worst), turn peak 0.09-0.13 m, closest 0.95 m."""
     env = Environment(
         wind=Wind(speed=3.0, direction=math.radians(direction)),
         noise=Noise(position=0.1, velocity=0.05),

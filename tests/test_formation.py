@@ -354,6 +354,41 @@ def test_the_velocity_integrator_is_bounded_and_starts_afresh_on_rejoining():
     assert np.allclose(np.hypot(*state.vel_bias[0]), 1.0)
 
 
+def test_a_command_overridden_after_the_law_teaches_the_velocity_integrator_nothing():
+    """The safety filter sent follower 1 another command: it flew that, not the law's, so
+    the step's shortfall is not learnt and the model of it starts again from its velocity;
+    the others keep what they learnt."""
+    on = replace(P, velocity_integrator=0.5)
+    _, before, _ = fly_lagging_followers(on, (0.0, 1.0), seconds=5.0)
+    t = before.t + 0.05
+    lp = np.array([2.0 * t, 0.0, -3.0])
+    vel = np.tile([1.0, 0.5, 0.0], (4, 1))
+    _, after = law.step(on, before, Leader(t, lp, np.array([2.0, 0, 0]), 0.0),
+                        followers(on_slots(lp, 0.0), vel))  # fmt: skip
+    which = np.array([False, True, False, False])
+    fixed = law.overridden(after, before, which, vel)
+    assert np.array_equal(fixed.vel_bias[1], before.vel_bias[1])
+    assert np.array_equal(fixed.vel_expected[1], vel[1, :2])
+    assert np.array_equal(fixed.vel_bias[[0, 2, 3]], after.vel_bias[[0, 2, 3]])
+    assert not np.array_equal(after.vel_bias[1], before.vel_bias[1])  # it would have learnt
+    assert law.overridden(after, before, np.zeros(4, bool), vel) is after
+
+
+def test_the_velocity_integrator_off_adds_nothing_whatever_its_state_holds():
+    """Off (the default), the commands are the law's bit for bit, even from a state that
+    holds a learnt shortfall (an integrator switched off)."""
+    lp = np.array([0.0, 0.0, -3.0])
+    pos = on_slots(lp, 0.0) + np.array([0.3, -0.2, 0.1])
+    vel = np.tile([0.2, -0.0, 0.0], (4, 1))
+    a = b = LawState()
+    for k in range(50):
+        leader = Leader(0.05 * k, lp + np.array([0.1 * k, 0, 0]), np.array([2.0, 0, 0]), 0.0)
+        ca, a = law.step(P, a, leader, followers(pos, vel))
+        b = replace(b, vel_bias=np.ones((4, 2)))
+        cb, b = law.step(P, b, leader, followers(pos, vel))
+        assert ca.vel.tobytes() == cb.vel.tobytes()
+
+
 def test_course_is_frozen_at_low_speed_with_hysteresis():
     P = FREE
     lp = np.array([0.0, 0.0, -3.0])

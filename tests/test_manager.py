@@ -576,6 +576,8 @@ def test_a_scripted_leader_flown_by_velocity_is_held_to_its_scripts_altitude():
     leader.local_vel = np.zeros(3)
     leader.local_pos = np.array([0.0, 0.0, -1.0])
     assert m._climb(leader, now + m.gcs.stale_timeout + 0.1, script) == 0.0  # stale: none
+    m._leader_climb = -0.3  # what the leader was last sent on top of its script ...
+    assert m._plan(now).vel[2] == -0.3  # ... is the followers' feedforward too
 
 
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])

@@ -74,6 +74,10 @@ def test_packed_payloads_frame_as_their_messages_do_signed_or_not():
                 assert a == b
             else:  # the same but for the signature's timestamp (and so the signature)
                 assert a[:-13] == b[:-13] and len(a) == len(b)
+                checker = FrameDecoder(signing=wire.Signing(signing.key))
+                decoded = [m for m, _ in checker.feed(a)]  # the signature holds
+                assert [type(m) for m in decoded] == [type(msg)]
+                assert packed.message().to_dict() == decoded[0].to_dict()
 
 
 def test_number_only_frames_decode_as_pymavlink_decodes_them():

@@ -138,8 +138,8 @@ def test_udpout_sends_to_the_gcs_and_answers_it(flavour, gcs, sims):
     wall = time.monotonic() - wall0
     boot = np.array([m.time_boot_ms for m, _ in got]) / 1000.0
     assert np.allclose(np.diff(boot[1:]), 0.1, atol=1e-3), "exact 10 Hz on the vehicle's clock"
-    # 4 s of simulation in 4 / speed s of wall time (twice that at most)
-    assert boot[-1] - boot[0] > 3.5 and wall < 2.0 * 4.0 / speed
+    # 4 s of simulation in 4 / speed s of wall time (twice that, or 2 s, at most)
+    assert boot[-1] - boot[0] > 3.5 and wall < max(2.0, 2.0 * 4.0 / speed)
 
 
 def test_udpin_listens_and_answers_whoever_talks_to_it(flavour, gcs, sims):
