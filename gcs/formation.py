@@ -350,12 +350,14 @@ def step(
     joined = fresh & ~active
     integral[joined] = 0.0
     last_cmd[joined] = vel[joined, :2]
-    bias = np.zeros((m, 2)) if st.vel_bias is None else st.vel_bias.copy()
-    bias[joined] = 0.0
-    expected = vel[:, :2].copy() if st.vel_expected is None else st.vel_expected.copy()
-    expected[joined] = vel[joined, :2]
-    bias_trial = bias
-    if p.velocity_integrator > 0.0 and dt > 0:
+    integrating = p.velocity_integrator > 0.0  # off: no work, no state
+    if integrating:
+        bias = np.zeros((m, 2)) if st.vel_bias is None else st.vel_bias.copy()
+        bias[joined] = 0.0
+        expected = vel[:, :2].copy() if st.vel_expected is None else st.vel_expected.copy()
+        expected[joined] = vel[joined, :2]
+        bias_trial = bias
+    if integrating and dt > 0:
         # the velocity the follower fell short of: what the law's last command (without
         # this integrator's own part) should have brought by now, through a lag of
         # velocity_lag, against its report; a long gap takes no more than the whole of it
@@ -412,7 +414,7 @@ def step(
     capped = size > cap
     correction[capped] *= (cap[capped] / size[capped])[:, None]
     cmd = correction @ r.T + ff
-    if p.velocity_integrator > 0.0:
+    if integrating:
         cmd += bias_trial
 
     # saturation: speed, then acceleration (rate of change of the command)
@@ -427,7 +429,12 @@ def step(
         cmd[fast] = last_cmd[fast] + change[fast] * (limit / step_norm[fast])[:, None]
     # anti-windup: no integration while the speed limit holds the command
     integral = np.where((over | ~fresh)[:, None], integral, trial)
-    bias = np.where((over | ~fresh)[:, None], bias, bias_trial)
+    learnt: dict[str, np.ndarray] = {}
+    if integrating:
+        learnt = {
+            "vel_bias": np.where((over | ~fresh)[:, None], bias, bias_trial),
+            "vel_expected": expected,
+        }
 
     vz = p.vertical_kp * (aim[:, 2] - pos[:, 2] - vel[:, 2] * tau) + lv[2]
     np.clip(vz, -p.max_climb, p.max_climb, out=vz)
@@ -444,10 +451,9 @@ def step(
     acc_cmd[~fresh] = 0.0
     yaw = np.full(m, psi if p.yaw == "course" else math.nan)
     last_cmd = np.where(fresh[:, None], cmd, last_cmd)
-    new_state = replace(
-        st, integral=integral, last_cmd=last_cmd, active=fresh.copy(), vel_bias=bias,
-        vel_expected=expected, last_acc=acc_cmd[:, :2].copy(),
-    )  # fmt: skip
+    if integrating:
+        learnt["last_acc"] = acc_cmd[:, :2].copy()
+    new_state = replace(st, integral=integral, last_cmd=last_cmd, active=fresh.copy(), **learnt)
     command = Command(
         vel=vel_cmd,
         acc=acc_cmd,
