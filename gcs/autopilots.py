@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mission.wire import Message, mavlink
+from mission.wire import Message, Packed, mavlink, pack_rows, row_dtype
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask bits
 IGNORE_POS = 0b111
@@ -78,7 +78,12 @@ class Dialect:
     #: and, when setpoints stop, stops as they do; False: the velocity is flown as it is
     #: (PX4), and a scripted leader is flown by position + velocity target (flown by
     #: velocity, steered to its path by the GCS on its estimate, PX4 SIH's formation
-    #: once reached 3.3 m RMS).
+    #: once reached 3.3 m RMS). Its followers' velocity setpoints then carry a position
+    #: target too, where each is (half a cycle on): in flight it asks nothing of the
+    #: velocity, and when setpoints stop (PX4 keeps the last one for COM_OF_LOSS_T, then
+    #: holds) every vehicle slows towards its last target alike, where followers flown
+    #: by velocity alone coasted on at full speed and one came within 0.58 m of its
+    #: leader on PX4 SIH.
     holds_path: bool = True
     #: The parameter that says what the vehicle does when setpoints stop, and its values
     #: for "hold" and "land", newest name first (empty: the autopilot has none to set).
@@ -197,19 +202,63 @@ def velocity_setpoint(
     acc: np.ndarray | None = None,
     yaw: float | None = None,
     hold_yaw: bool = True,
+    pos: np.ndarray | None = None,
 ) -> Message:
     """SET_POSITION_TARGET_LOCAL_NED with a velocity (NED, m/s) and optional acceleration.
 
     ``yaw`` (rad) when given; else with ``hold_yaw`` a zero yaw rate (keep the
-    heading), else neither (ArduCopter then faces the direction of travel).
+    heading), else neither (ArduCopter then faces the direction of travel). ``pos``
+    (local NED, m), when given, is sent as the position target the velocity is flown
+    from (``Dialect.holds_path``).
     """
-    mask = IGNORE_POS | (IGNORE_ACC if acc is None else 0)
+    mask = (IGNORE_POS if pos is None else 0) | (IGNORE_ACC if acc is None else 0)
     if yaw is not None and math.isfinite(yaw):
         return _position_target(
-            target, time_boot_ms, mask | IGNORE_YAW_RATE, vel=vel, acc=acc, yaw=yaw
+            target, time_boot_ms, mask | IGNORE_YAW_RATE, pos=pos, vel=vel, acc=acc, yaw=yaw
         )
     mask |= IGNORE_YAW if hold_yaw else IGNORE_YAW | IGNORE_YAW_RATE
-    return _position_target(target, time_boot_ms, mask, vel=vel, acc=acc)
+    return _position_target(target, time_boot_ms, mask, pos=pos, vel=vel, acc=acc)
+
+
+_TARGET = mavlink.MAVLink_set_position_target_local_ned_message
+_TARGET_ROW = row_dtype(_TARGET)
+
+
+def velocity_setpoints(
+    targets: np.ndarray,
+    time_boot_ms: int,
+    vel: np.ndarray,
+    acc: np.ndarray,
+    yaw: np.ndarray,
+    pos: np.ndarray,
+) -> list[Packed]:
+    """``velocity_setpoint`` for N vehicles at once, packed (``mission.wire.Packed``): row
+    i, byte for byte, is ``velocity_setpoint(targets[i], time_boot_ms, vel[i], acc[i],
+    yaw[i], pos=pos[i])``, where a row of ``acc`` or ``pos`` with a NaN in it, or a NaN
+    ``yaw``, stands for None (the heading then held). ``vel``, ``acc``, ``pos`` (N, 3),
+    local NED (m/s, m/s², m); ``yaw`` (N,), rad."""
+    n = len(targets)
+    rows = np.zeros(n, _TARGET_ROW)
+    rows["time_boot_ms"] = time_boot_ms
+    rows["target_system"] = targets
+    rows["target_component"] = mavlink.MAV_COMP_ID_AUTOPILOT1
+    rows["coordinate_frame"] = mavlink.MAV_FRAME_LOCAL_NED
+    mask = np.zeros(n, dtype=np.uint16)
+    for names, values, ignore in (
+        ("xyz", pos, IGNORE_POS),
+        (("afx", "afy", "afz"), acc, IGNORE_ACC),
+    ):
+        given = ~np.isnan(values).any(axis=1)
+        mask[~given] |= ignore
+        for k, name in enumerate(names):
+            rows[name] = np.where(given, values[:, k], 0.0)
+    for k, name in enumerate(("vx", "vy", "vz")):
+        rows[name] = vel[:, k]
+    has_yaw = ~np.isnan(yaw)
+    rows["yaw"] = np.where(has_yaw, yaw, 0.0)
+    mask |= np.where(has_yaw, IGNORE_YAW_RATE, IGNORE_YAW).astype(np.uint16)
+    rows["type_mask"] = mask
+    return pack_rows(_TARGET, rows)
 
 
 def trajectory_setpoint(

@@ -72,11 +72,11 @@ from gcs.fleet import Fleet, VehicleState
 from gcs.metrics import FlightMetrics
 from mission.model import Mission
 from mission.profile import LeaderProfile
-from mission.wire import Message, mavlink
+from mission.wire import Message, Packed, mavlink
 
 log = logging.getLogger("gcs.manager")
 
-Outgoing = tuple[int, Message]
+Outgoing = tuple[int, Message | Packed]
 
 #: Seconds between retries of an unacknowledged command, and of mode/arm requests.
 COMMAND_RETRY = 1.0
@@ -253,16 +253,6 @@ def _airborne(s: VehicleState) -> bool:
     return s.local_pos is not None and float(s.local_pos[2]) < -1.0
 
 
-def _now_position(s: VehicleState, now: float) -> np.ndarray:
-    """A vehicle's common-frame position brought forward to ``now`` from its last sample.
-
-    Samples of different vehicles are taken at different times, so each is moved
-    on by its age (from the instant it was taken, gcs/fleet.py) at its own
-    velocity: the law and the figures then compare positions of one instant.
-    """
-    return s.common_pos + s.local_vel * _age(s, now)
-
-
 def _age(s: VehicleState, now: float) -> float:
     """How far a vehicle's last sample is brought forward to ``now``, s: its age, bounded."""
     return min(s.age(now), MAX_EXTRAPOLATION)
@@ -365,7 +355,7 @@ class Manager:
         self._leader_cmd = np.full(3, math.nan)  # last velocity sent to a scripted leader
         self._leader_climb = 0.0  # m/s (NED down), sent it on top of its script's velocity
         self._leader_start: np.ndarray | None = None  # its local position at formation start
-        self._follower_out: dict[int, Message] = {}
+        self._follower_out: dict[int, Message | Packed] = {}
         self._params_out: list[Outgoing] = []  # PARAM_SETs of this tick
         #: Vehicles lost during the formation, by name; when each one's trouble began.
         self.lost: set[str] = set()
@@ -533,9 +523,14 @@ class Manager:
                 self.law_state.t, leader.boot_time,
             )  # fmt: skip
             self.law_state = formation.LawState()
+        # each sample brought forward to now by its age (from the instant it was taken,
+        # gcs/fleet.py) at its own velocity: samples of different vehicles are taken at
+        # different times, and the law and the figures compare positions of one instant
         m = len(self.followers)
-        pos = np.full((m, 3), math.nan)
+        pos = np.full((m, 3), math.nan)  # common frame
+        local = np.full((m, 3), math.nan)  # each one's own local frame
         vel = np.zeros((m, 3))
+        age = np.zeros(m)
         fresh = np.zeros(m, dtype=bool)
         for i, f in enumerate(self.followers):
             task = self.tasks[f.sysid]
@@ -543,13 +538,18 @@ class Manager:
             if ok != (not task.stale):
                 task.stale = not ok
                 log.info("%s (%d) %s", f.name, f.sysid, "is stale" if task.stale else "rejoined")
-            if f.common_pos is not None:
-                pos[i] = _now_position(f, now)
+            common = f.common_pos
+            if common is not None:
+                pos[i] = common
+                local[i] = f.local_pos
                 vel[i] = f.local_vel
+                age[i] = _age(f, now)
             fresh[i] = (
                 ok and task.step == Step.READY and f.armed and self._in_guided(f)
                 and f.sysid not in self.held and f.sysid not in self.operator_landed
             )  # fmt: skip
+        pos += vel * age[:, None]
+        local += vel * age[:, None]
         if coast is None:
             coast = formation.Leader(
                 leader.boot_time,
@@ -577,24 +577,47 @@ class Manager:
         held = cmd.valid & ~cmd.saturated
         accel = cmd.acc.copy()
         accel[held] = drag.feedforward(accel[held], cmd.vel[held], self._drags()[held])
-        out: list[Outgoing] = []
-        ms = self._ms(now)
-        for i, f in enumerate(self.followers):
-            if f.sysid in self._rejoining or f.sysid in self.operator_landed:
-                continue  # being brought up again (its own sequence talks to it), or landing
-            if cmd.valid[i]:
-                acc = accel[i] if self.params.accel_feedforward else None
-                yaw = None if math.isnan(cmd.yaw[i]) else float(cmd.yaw[i])
-                msg = ap.velocity_setpoint(f.sysid, ms, cmd.vel[i], acc, yaw)
-            else:
-                msg = ap.velocity_setpoint(f.sysid, ms, np.zeros(3))
-            self._follower_out[f.sysid] = msg
-            out.append((f.sysid, msg))
+        out = self._setpoints(now, cmd, accel, local)
         errors = np.where(cmd.valid, np.linalg.norm(cmd.slot_pos - pos, axis=1), math.nan)
         self.last_errors = errors
         self._last_cycle = now
         vel[np.isnan(pos[:, 0])] = math.nan
         self._record_cycle(now, cmd, errors, pos, vel)
+        return out
+
+    def _setpoints(
+        self, now: float, cmd: formation.Command, accel: np.ndarray, local: np.ndarray
+    ) -> list[Outgoing]:
+        """Every follower's setpoint for this cycle, packed at once (but for one being
+        brought up again, whose own sequence talks to it, or one landing): ``cmd``'s
+        velocity with ``accel`` fed forward (NED m/s²) where valid, else zero velocity.
+
+        Where the autopilot does not integrate the velocity itself (PX4, not
+        ``Dialect.holds_path``), a valid one carries a position target too: where the
+        follower is by now (``local``, its local NED, m), half a setpoint period on, so
+        that the target is where it is on average until the next one and asks nothing of
+        the velocity. When setpoints stop, it then slows towards it as its leader slows
+        towards its own last target."""
+        sending = [
+            i for i, f in enumerate(self.followers)
+            if f.sysid not in self._rejoining and f.sysid not in self.operator_landed
+        ]  # fmt: skip
+        if not sending:
+            return []
+        rows = np.array(sending)
+        valid = cmd.valid[rows]
+        vel = np.where(valid[:, None], cmd.vel[rows], 0.0)
+        nan = np.full((len(rows), 3), math.nan)
+        acc = accel[rows] if self.params.accel_feedforward else nan
+        acc = np.where(valid[:, None], acc, math.nan)
+        yaw = np.where(valid, cmd.yaw[rows], math.nan)
+        flown_from = np.array([not self._dialect(self.followers[i]).holds_path for i in sending])
+        pos = local[rows] + vel * (0.5 / self.gcs.rate)
+        pos[~(valid & flown_from)] = math.nan
+        targets = np.array([self.followers[i].sysid for i in sending])
+        msgs = ap.velocity_setpoints(targets, self._ms(now), vel, acc, yaw, pos)
+        out = list(zip(targets.tolist(), msgs, strict=True))
+        self._follower_out.update(out)
         return out
 
     def _assigned_slots(self, pos: np.ndarray, leader: formation.Leader) -> np.ndarray:

@@ -16,12 +16,14 @@ from __future__ import annotations
 
 import binascii
 import hashlib
+import re
 import struct
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 STX_V1 = 0xFE
@@ -411,6 +413,35 @@ class Packed(NamedTuple):
         streams packed this way are; the payload is in wire order)."""
         values = self.kind.unpacker.unpack(self.payload)
         return self.kind(**dict(zip(self.kind.ordered_fieldnames, values, strict=True)))
+
+    def get_type(self) -> str:
+        """The message's name, as a pymavlink object's ``get_type()``."""
+        return self.kind.msgname
+
+
+#: struct's codes (as pymavlink's unpackers use them) as numpy's, little-endian.
+_NUMPY_CODES = {"B": "u1", "b": "i1", "H": "<u2", "h": "<i2", "I": "<u4", "i": "<i4",
+                "Q": "<u8", "q": "<i8", "f": "<f4", "d": "<f8"}  # fmt: skip
+
+
+def row_dtype(kind: type[Message]) -> np.dtype:
+    """A numpy record whose bytes are a ``kind`` payload as its unpacker packs it
+    (untrimmed): one field per message field, named as it, in wire order. Only for
+    messages of scalar fields (no arrays, no strings)."""
+    fmt = kind.unpacker.format
+    codes = re.findall(r"(\d*)([a-zA-Z])", fmt.lstrip("<"))
+    if any(count or code not in _NUMPY_CODES for count, code in codes):
+        raise ValueError(f"{kind.msgname} has array or string fields ({fmt}): not a row")
+    dtype = np.dtype([(name, _NUMPY_CODES[code]) for name, (_, code)
+                      in zip(kind.ordered_fieldnames, codes, strict=True)])  # fmt: skip
+    assert dtype.itemsize == kind.unpacker.size
+    return dtype
+
+
+def pack_rows(kind: type[Message], rows: np.ndarray) -> list[Packed]:
+    """Each record of ``rows`` (``row_dtype(kind)``) as a Packed ``kind`` message."""
+    data, size = rows.tobytes(), rows.dtype.itemsize
+    return [Packed(kind, data[i : i + size]) for i in range(0, len(data), size)]
 
 
 class FrameEncoder:

@@ -326,8 +326,9 @@ def _coasted(track: dict[int, list[tuple[float, ...]]], mission) -> dict:
     (``moved``), how long until it was slower than 0.2 m/s for good, s of its own time
     (``stopped``; None: never), how far behind the leader each follower stayed at least,
     along the leader's course as the GCS died, m (``behind``; negative: it passed it),
-    and the closest two came, m (``closest``: each local frame placed at the vehicle's
-    mission start, its home; samples compared as received).
+    and by how much it closed in on it (``closed_in``: that distance as first heard less
+    the least), and the closest two came, m (``closest``: each local frame placed at the
+    vehicle's mission start, its home; samples compared as received).
     """
     import numpy as np
 
@@ -360,7 +361,9 @@ def _coasted(track: dict[int, list[tuple[float, ...]]], mission) -> dict:
     lead = mission.leader_vehicle.sysid
     first = np.array(track[lead][0][4:6])
     course = first / np.linalg.norm(first)  # the leader's as the GCS died
-    out["behind"] = {str(k): float(np.min((at(lead) - at(k)) @ course)) for k in ids if k != lead}
+    behind = {k: (at(lead) - at(k)) @ course for k in ids if k != lead}
+    out["behind"] = {str(k): float(np.min(b)) for k, b in behind.items()}
+    out["closed_in"] = {str(k): float(b[0] - np.min(b)) for k, b in behind.items()}
     out["closest"] = min(
         float(np.min(np.linalg.norm(at(a) - at(b), axis=1)))
         for i, a in enumerate(ids) for b in ids[i + 1:]

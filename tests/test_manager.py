@@ -522,10 +522,13 @@ def test_when_the_gcs_dies_every_vehicle_stops_alike_and_no_follower_overruns_th
     """The GCS killed 5 s into a 1.5 m/s leg (nothing more is sent). An ArduPilot leader
     is flown by velocity like the followers, so every vehicle coasts GUID_TIMEOUT and
     brakes the same way (flown by a position target it flew 0.6 m back to it while its
-    followers braked and one passed it); PX4 holds every vehicle after COM_OF_LOSS_T
-    (its leader still on a position target: on our simulator it stops with the others,
-    not on PX4 SIH, README). None flies back more than 0.4 m, every follower stays behind
-    the leader along its course, all stop within 8 s, and no two come within 0.7 m."""
+    followers braked and one passed it). PX4 keeps the last setpoints for COM_OF_LOSS_T,
+    then holds: its leader is on a position + velocity target and every follower's
+    velocity carries its own position as a target, so all slow towards their last
+    targets alike and no follower closes in on the leader by more than 0.15 m (flown by
+    velocity alone they coasted on and closed in by 0.3-0.41 m; on PX4 SIH one came
+    within 0.58 m). None flies back more than 0.4 m, every follower stays behind the
+    leader along its course, all stop within 8 s, and no two come within 0.7 m."""
     rec = Recorder()
     fly_offline(short(seconds=30.0), flavour=flavour, restart=(5.0, 12.0), on_frame=rec)
     died = rec.at(5.0)["t"]  # the first GCS's formation time, until the new one starts
@@ -538,6 +541,9 @@ def test_when_the_gcs_dies_every_vehicle_stops_alike_and_no_follower_overruns_th
     assert np.all(back <= 0.4), back
     along = (pos[:, 1:, :2] - pos[:, :1, :2]) @ course  # each follower ahead of the leader, m
     assert np.all(along < 0.0), along.max(axis=0)
+    if flavour == "px4":
+        closed_in = along.max(axis=0) - along[0]
+        assert np.all(closed_in <= 0.15), closed_in
     speed = np.linalg.norm(vel[:, :, :2], axis=2)
     moving = np.flatnonzero((speed >= 0.2).any(axis=1))
     assert t[moving[-1]] <= 8.0, speed[-1]

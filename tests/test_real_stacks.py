@@ -212,15 +212,22 @@ PX4_HOLD, PX4_RTL, GUIDED = (4 << 16) | (3 << 24), (4 << 16) | (5 << 24), 4
 def test_px4_holds_when_the_gcs_dies_and_a_new_gcs_attaches(tmp_path):
     """With COM_OBL_RC_ACT set to Hold at bring-up, PX4 keeps its last setpoint for
     COM_OF_LOSS_T after the GCS is killed, then holds: never Return, which would fly
-    every follower home across the others. A GCS started then attaches to the hovering
-    pair (OFFBOARD again, no takeoff) and flies the formation. The follower that overran
-    its leader when the first GCS died (PX4's leader is still flown by a position target,
-    README) starts 4-5 m off its slot, and PX4 SIH's estimator floor keeps it from
-    "formed" (0.3 m held 3 s) within the 30 s: measured RMS 1.02 m over the phase."""
+    every follower home across the others. Leader and follower slow down alike: the
+    leader's last target is a position + velocity, the follower's velocity carries its
+    own position as a target (measured in six flights: both slowed from 2.2-2.9 m/s to
+    0.4 m/s within 2.2 s; the follower, often still catching up as the GCS died,
+    closed in on the leader by 0.12-1.02 m and stayed 1.22-1.94 m behind it; flown by
+    velocity alone it coasted on for COM_OF_LOSS_T, closed in by 1.74 m and came within
+    0.58-0.81 m of it). A GCS started then attaches to the hovering pair (OFFBOARD
+    again, no takeoff) and flies the formation; PX4 SIH's estimator floor (README) is
+    in its figures."""
     seen = run_gcs_dies("px4-sih", PAIR, 2, tmp_path, restart=30.0)
     for sysid in ("1", "2"):
         assert seen["modes"][sysid][-1] == PX4_HOLD, seen
         assert PX4_RTL not in seen["modes"][sysid], seen
+    assert seen["closed_in"]["2"] <= 1.3, seen
+    assert seen["behind"]["2"] >= 0.9, seen  # its slot is 2 m behind
+    assert seen["closest"] >= 1.0, seen
     assert_attached(seen["restarted"], formed=False)
     (phase,) = seen["restarted"]["summary"]["formation"]["phases"]
     assert phase["rms_all"] <= 1.3, phase

@@ -1,5 +1,6 @@
 """The parts made fast for 254-vehicle fleets, each against the slow, plain way it replaced:
-MAVLink framing against pymavlink's, the flight figures' running aggregates against every
+MAVLink framing against pymavlink's, every follower's setpoint packed at once against one
+message built at a time, the flight figures' running aggregates against every
 sample kept, the minimum separation against every pair, the safety filter's exact
 closest approach against its samples, and the simulator's lateness histogram."""
 
@@ -78,6 +79,48 @@ def test_packed_payloads_frame_as_their_messages_do_signed_or_not():
                 decoded = [m for m, _ in checker.feed(a)]  # the signature holds
                 assert [type(m) for m in decoded] == [type(msg)]
                 assert packed.message().to_dict() == decoded[0].to_dict()
+
+
+_FLOATS = st.floats(-1e4, 1e4, width=32)
+_ROW = st.tuples(
+    st.integers(1, 255),
+    st.tuples(_FLOATS, _FLOATS, _FLOATS),  # velocity
+    st.none() | st.tuples(_FLOATS, _FLOATS, _FLOATS),  # acceleration
+    st.none() | st.floats(-math.pi, math.pi),  # yaw
+    st.none() | st.tuples(_FLOATS, _FLOATS, _FLOATS),  # position
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(_ROW, min_size=1, max_size=12), st.integers(0, 2**32 - 1))
+def test_every_followers_setpoint_packed_at_once_is_byte_for_byte_the_one_built_alone(rows, ms):
+    """The GCS packs every follower's SET_POSITION_TARGET_LOCAL_NED in one go
+    (``ap.velocity_setpoints``, NaN standing for "none"); each frame is the one the
+    per-message builder gives, whatever is given or left out."""
+    from gcs import autopilots as ap
+
+    def arr(values):
+        return np.array([v if v is not None else (math.nan,) * 3 for v in values], dtype=float)
+
+    targets = np.array([r[0] for r in rows])
+    vel, acc, pos = arr([r[1] for r in rows]), arr([r[2] for r in rows]), arr([r[4] for r in rows])
+    yaw = np.array([math.nan if r[3] is None else r[3] for r in rows])
+    packed_enc, plain_enc = FrameEncoder(255, 190), FrameEncoder(255, 190)
+    at_once = ap.velocity_setpoints(targets, ms, vel, acc, yaw, pos)
+    for row, packed in zip(rows, at_once, strict=True):
+        target, v, a, y, p = row
+        alone = ap.velocity_setpoint(
+            target, ms, np.array(v), None if a is None else np.array(a), y,
+            pos=None if p is None else np.array(p),
+        )  # fmt: skip
+        assert packed_enc.encode(packed) == plain_enc.encode(alone)
+        assert packed.get_type() == alone.get_type()
+
+
+def test_a_row_is_only_made_of_a_message_of_scalar_fields():
+    assert wire.row_dtype(mavlink.MAVLink_local_position_ned_message).itemsize == 28
+    with pytest.raises(ValueError, match="STATUSTEXT has array or string fields"):
+        wire.row_dtype(mavlink.MAVLink_statustext_message)
 
 
 def test_number_only_frames_decode_as_pymavlink_decodes_them():
