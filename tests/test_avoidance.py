@@ -20,6 +20,7 @@ REVERSAL = load_mission(ROOT / "mission" / "seven_vee_reversal.yaml")
 FIGURE_EIGHT = load_mission(ROOT / "mission" / "seven_vee_figure_eight.yaml")
 CROSSING = load_mission(ROOT / "mission" / "paper_crossing.yaml")
 PAPER = load_mission(ROOT / "mission" / "paper_table3.yaml")
+RING = load_mission(ROOT / "mission" / "ring_crossing.yaml")
 #: The reversal scripted at once: the leader's velocity steps from 3 m/s north to 3 m/s
 #: south, so it brakes as hard as it can, then runs after its position target (real
 #: ArduCopter SITL at up to 6.5 m/s, straight back along its track).
@@ -80,6 +81,20 @@ def test_followers_that_must_cross_each_other_to_reach_their_slots_keep_apart(fl
     assert s["avoidance"]["cycles"] > 0
     assert s["formation"]["time_to_form"] is not None
     assert s["formation"]["time_to_form"] < 12.0
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_a_ring_of_six_crossing_through_its_centre_keeps_apart_and_forms(flavour):
+    """mission/ring_crossing.yaml: six followers on a 2.5 m ring, each bound for the
+    opposite point: every way goes through the centre at once (measured: closest 1.08 /
+    0.73 m, formed in 12.7 / 13.1 s; on real ArduCopter SITL, tests/test_real_stacks.py,
+    0.90-1.15 m and 10.8-16.0 s)."""
+    s = fly_offline(RING, flavour=flavour).summary
+    assert s["phase"] == "done" and s["lost"] == []
+    assert separation(s) >= 0.7, s["formation"]["min_separation"]
+    assert s["avoidance"]["cycles"] > 0
+    assert s["formation"]["time_to_form"] is not None
+    assert s["formation"]["time_to_form"] < 18.0
 
 
 def test_the_paper_formation_forms_as_fast_with_the_filter_standing_by():

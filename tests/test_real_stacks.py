@@ -179,13 +179,15 @@ def test_px4_sih_flies_the_paper_formation(tmp_path, ramp):
         # both on the simulator by default)
         pytest.param("paper_crossing", marks=pytest.mark.slow),
         pytest.param("seven_vee_figure_eight", marks=pytest.mark.slow),
+        pytest.param("ring_crossing", marks=pytest.mark.slow),
     ],
 )
 def test_arducopter_sitl_keeps_every_two_vehicles_apart(tmp_path, name):
     """tests/test_avoidance.py's missions on real vehicles, every figure from the tlog.
     Measured: the reversal 1.44-1.45 m apart at closest, formed again (0.02 m RMS) as
     the leader slows; the crossing 0.80-0.84 m, formed in 9.8-11.0 s; the figure-eight
-    1.90 m, the filter idle, 0.07-0.09 m RMS in the loops."""
+    1.90 m, the filter idle, 0.07-0.09 m RMS in the loops; the ring of six crossing
+    through its centre 0.90-1.15 m, formed in 10.8-16.0 s."""
     flight = fly(tmp_path / "flight", "arducopter-sitl", ROOT / "mission" / f"{name}.yaml", 4)
     f, avoidance = flight.figures, flight.summary["avoidance"]
     assert flight.status == 0, flight.output
@@ -198,6 +200,9 @@ def test_arducopter_sitl_keeps_every_two_vehicles_apart(tmp_path, name):
     elif name == "paper_crossing":
         assert avoidance["cycles"] > 0, avoidance
         assert f["time_to_form"] is not None and f["time_to_form"] <= 14.0, f
+    elif name == "ring_crossing":
+        assert avoidance["cycles"] > 0, avoidance
+        assert f["time_to_form"] is not None and f["time_to_form"] <= 20.0, f
     else:
         assert avoidance["cycles"] <= 10, avoidance
         assert flight.worst(("right loop", "left loop"), "rms") <= 0.15
