@@ -4,8 +4,8 @@ For 4, 50 and 254 followers fed synthetic telemetry at 20 Hz, it measures
 
 * **cycle**: the wall time of ``GroundStation.receive`` on the leader's
   LOCAL_POSITION_NED, which is the whole control cycle: fleet update, the
-  formation law, one SET_POSITION_TARGET_LOCAL_NED per follower built and
-  encoded as a MAVLink 2 frame, the flight metrics. p50 / p99 / max in ms;
+  formation law, every follower's SET_POSITION_TARGET_LOCAL_NED packed (in one
+  go) and encoded as a MAVLink 2 frame, the flight metrics. p50 / p99 / max in ms;
 * **CPU**: the process CPU time (``time.process_time``) of everything the GCS
   core does in a flight-second: decoding every telemetry frame, the fleet
   updates, every control cycle and the 80 Hz supervisor ticks, in CPU s per
