@@ -60,8 +60,8 @@ GRID_RATE = 50.0
 ENVELOPE_WINDOW = 4.0
 #: The leader's velocity is averaged over this window, centred, for its course, s.
 COURSE_WINDOW = 0.5
-# SET_POSITION_TARGET_LOCAL_NED type_mask: position ignored, velocity used
-_IGNORE_POS = 0b111
+# SET_POSITION_TARGET_LOCAL_NED type_mask: velocity used (a formation setpoint, where
+# takeoff and the OFFBOARD prestream send positions only)
 _IGNORE_VEL = 0b111 << 3
 
 
@@ -127,14 +127,11 @@ def read_tlog(path: str | Path, sysids: list[int], followers: list[int], gcs_sys
         src, comp = msg.get_srcSystem(), msg.get_srcComponent()
         kind = msg.get_type()
         if kind == "SET_POSITION_TARGET_LOCAL_NED":
-            velocity_only = (
-                msg.type_mask & _IGNORE_POS == _IGNORE_POS and not msg.type_mask & _IGNORE_VEL
-            )
             if (
                 src == gcs_sysid
                 and start is None
                 and msg.target_system in followers
-                and velocity_only
+                and not msg.type_mask & _IGNORE_VEL
             ):
                 start = stamp - t0
             continue

@@ -209,7 +209,8 @@ def velocity_setpoint(
     ``yaw`` (rad) when given; else with ``hold_yaw`` a zero yaw rate (keep the
     heading), else neither (ArduCopter then faces the direction of travel). ``pos``
     (local NED, m), when given, is sent as the position target the velocity is flown
-    from (``Dialect.holds_path``).
+    from (``Dialect.holds_path``; the GCS packs those in one go, ``velocity_setpoints``,
+    and this is what each of its rows must be).
     """
     mask = (IGNORE_POS if pos is None else 0) | (IGNORE_ACC if acc is None else 0)
     if yaw is not None and math.isfinite(yaw):
@@ -234,9 +235,10 @@ def velocity_setpoints(
 ) -> list[Packed]:
     """``velocity_setpoint`` for N vehicles at once, packed (``mission.wire.Packed``): row
     i, byte for byte, is ``velocity_setpoint(targets[i], time_boot_ms, vel[i], acc[i],
-    yaw[i], pos=pos[i])``, where a row of ``acc`` or ``pos`` with a NaN in it, or a NaN
-    ``yaw``, stands for None (the heading then held). ``vel``, ``acc``, ``pos`` (N, 3),
-    local NED (m/s, m/s², m); ``yaw`` (N,), rad."""
+    yaw[i], pos=pos[i])``, where a row of ``acc`` or ``pos`` with a value not finite in it,
+    or a ``yaw`` not finite, stands for None (the heading then held). ``targets`` (N,)
+    sysids; ``vel``, ``acc``, ``pos`` (N, 3), local NED (m/s, m/s², m); ``yaw`` (N,),
+    rad."""
     n = len(targets)
     rows = np.zeros(n, _TARGET_ROW)
     rows["time_boot_ms"] = time_boot_ms
@@ -248,13 +250,13 @@ def velocity_setpoints(
         ("xyz", pos, IGNORE_POS),
         (("afx", "afy", "afz"), acc, IGNORE_ACC),
     ):
-        given = ~np.isnan(values).any(axis=1)
+        given = np.isfinite(values).all(axis=1)
         mask[~given] |= ignore
         for k, name in enumerate(names):
             rows[name] = np.where(given, values[:, k], 0.0)
     for k, name in enumerate(("vx", "vy", "vz")):
         rows[name] = vel[:, k]
-    has_yaw = ~np.isnan(yaw)
+    has_yaw = np.isfinite(yaw)
     rows["yaw"] = np.where(has_yaw, yaw, 0.0)
     mask |= np.where(has_yaw, IGNORE_YAW_RATE, IGNORE_YAW).astype(np.uint16)
     rows["type_mask"] = mask

@@ -121,6 +121,12 @@ MAX_EXTRAPOLATION = 0.5
 LEADER_ALTITUDE_GAIN = 1.0
 #: ... at most this fast, m/s.
 LEADER_CLIMB_MAX = 0.5
+#: On PX4 a follower's velocity setpoint carries its own position as a target (so that
+#: when the GCS dies it slows as its leader does, Manager._setpoints) only with telemetry
+#: asked for at this rate or more, Hz: a target from a 5 Hz picture pulled the followers
+#: about (paper mission, PX4 flavour: 0.05-0.12 m RMS against 0.015-0.08 m without;
+#: at 10 and 20 Hz no difference).
+POSITION_TARGET_RATE = 10.0
 #: What the operator can ask (``Manager.operate``).
 OPERATOR_ACTIONS = ("hold", "land", "resume", "abort")
 
@@ -253,6 +259,21 @@ def _airborne(s: VehicleState) -> bool:
     return s.local_pos is not None and float(s.local_pos[2]) < -1.0
 
 
+@dataclass(frozen=True)
+class _MovingTargets:
+    """A cycle's follower setpoints as packed (``ap.velocity_setpoints``' arguments, rows
+    of ``targets``, the sysids) at ``at`` s, and the messages, so that a keep-alive can
+    move their position targets on."""
+
+    targets: np.ndarray
+    vel: np.ndarray
+    acc: np.ndarray
+    yaw: np.ndarray
+    pos: np.ndarray
+    at: float
+    msgs: list[Packed]
+
+
 def _age(s: VehicleState, now: float) -> float:
     """How far a vehicle's last sample is brought forward to ``now``, s: its age, bounded."""
     return min(s.age(now), MAX_EXTRAPOLATION)
@@ -356,6 +377,7 @@ class Manager:
         self._leader_climb = 0.0  # m/s (NED down), sent it on top of its script's velocity
         self._leader_start: np.ndarray | None = None  # its local position at formation start
         self._follower_out: dict[int, Message | Packed] = {}
+        self._moving_targets: _MovingTargets | None = None  # the last cycle's, to move on
         self._params_out: list[Outgoing] = []  # PARAM_SETs of this tick
         #: Vehicles lost during the formation, by name; when each one's trouble began.
         self.lost: set[str] = set()
@@ -594,10 +616,12 @@ class Manager:
 
         Where the autopilot does not integrate the velocity itself (PX4, not
         ``Dialect.holds_path``), a valid one carries a position target too: where the
-        follower is by now (``local``, its local NED, m), half a setpoint period on, so
-        that the target is where it is on average until the next one and asks nothing of
-        the velocity. When setpoints stop, it then slows towards it as its leader slows
-        towards its own last target."""
+        follower is by now (``local``, its local NED, m), half a cycle on (a cycle runs
+        on each of the leader's samples, asked for at ``telemetry_rate``), so that the
+        target is where it is on average until the next one and asks nothing of the
+        velocity. When setpoints stop, it then slows towards it as its leader slows
+        towards its own last target. Only with telemetry of POSITION_TARGET_RATE or more.
+        ``now``: the cycle's time, s."""
         sending = [
             i for i, f in enumerate(self.followers)
             if f.sysid not in self._rejoining and f.sysid not in self.operator_landed
@@ -611,14 +635,38 @@ class Manager:
         acc = accel[rows] if self.params.accel_feedforward else nan
         acc = np.where(valid[:, None], acc, math.nan)
         yaw = np.where(valid, cmd.yaw[rows], math.nan)
-        flown_from = np.array([not self._dialect(self.followers[i]).holds_path for i in sending])
-        pos = local[rows] + vel * (0.5 / self.gcs.rate)
+        fast = self.gcs.telemetry_rate >= POSITION_TARGET_RATE
+        flown_from = np.array(
+            [fast and not self._dialect(self.followers[i]).holds_path for i in sending]
+        )
+        pos = local[rows] + vel * (0.5 / self.gcs.telemetry_rate)  # a cycle per leader sample
         pos[~(valid & flown_from)] = math.nan
         targets = np.array([self.followers[i].sysid for i in sending])
         msgs = ap.velocity_setpoints(targets, self._ms(now), vel, acc, yaw, pos)
+        self._moving_targets = _MovingTargets(targets, vel, acc, yaw, pos, now, msgs)
         out = list(zip(targets.tolist(), msgs, strict=True))
         self._follower_out.update(out)
         return out
+
+    def _keep_alive(self, now: float) -> list[Outgoing]:
+        """Every follower's last setpoint again (leader telemetry slower than the setpoint
+        rate), each last cycle's position target moved on to ``now`` (s) at its velocity:
+        sent as it was, a target left behind would pull a PX4 follower back at MPC_XY_P
+        times the distance (1.4 m/s after 0.5 s at 3 m/s)."""
+        again: dict[int, Message | Packed] = {}
+        last = self._moving_targets
+        if last is not None:
+            sent = zip(last.targets.tolist(), last.msgs, strict=True)
+            current = np.array([self._follower_out.get(t) is m for t, m in sent])
+            moving = current & np.isfinite(last.pos).all(axis=1)
+            if moving.any():
+                pos = last.pos[moving] + last.vel[moving] * (now - last.at)
+                msgs = ap.velocity_setpoints(
+                    last.targets[moving], self._ms(now), last.vel[moving], last.acc[moving],
+                    last.yaw[moving], pos,
+                )  # fmt: skip
+                again = dict(zip(last.targets[moving].tolist(), msgs, strict=True))
+        return [(sysid, again.get(sysid, msg)) for sysid, msg in self._follower_out.items()]
 
     def _assigned_slots(self, pos: np.ndarray, leader: formation.Leader) -> np.ndarray:
         """The slots (M, 3) the followers fly, in follower order: the mission's, or with
@@ -1091,7 +1139,7 @@ class Manager:
             out += self._hold_followers(now)
         elif now - self._last_cycle > 2.5 / self.gcs.rate:
             # leader telemetry slower than the setpoint rate: keep the followers' stream alive
-            out += [(sysid, msg) for sysid, msg in self._follower_out.items()]
+            out += self._keep_alive(now)
         return out
 
     def _climb(self, leader: VehicleState, now: float, pos: np.ndarray) -> float:

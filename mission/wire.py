@@ -434,7 +434,8 @@ def row_dtype(kind: type[Message]) -> np.dtype:
         raise ValueError(f"{kind.msgname} has array or string fields ({fmt}): not a row")
     dtype = np.dtype([(name, _NUMPY_CODES[code]) for name, (_, code)
                       in zip(kind.ordered_fieldnames, codes, strict=True)])  # fmt: skip
-    assert dtype.itemsize == kind.unpacker.size
+    if dtype.itemsize != kind.unpacker.size:
+        raise ValueError(f"{kind.msgname}: a row of {dtype.itemsize} bytes for {fmt}")
     return dtype
 
 

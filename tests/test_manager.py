@@ -16,6 +16,7 @@ from conftest import assert_paper_figures
 
 from flights.run import fly_offline
 from gcs.__main__ import exit_status
+from gcs.autopilots import IGNORE_POS
 from mission.loader import load_mission
 from mission.model import Segment
 from mission.wire import FrameDecoder, mavlink
@@ -584,6 +585,41 @@ def test_a_scripted_leader_flown_by_velocity_is_held_to_its_scripts_altitude():
     assert m._climb(leader, now + m.gcs.stale_timeout + 0.1, script) == 0.0  # stale: none
     m._leader_climb = -0.3  # what the leader was last sent on top of its script ...
     assert m._plan(now).vel[2] == -0.3  # ... is the followers' feedforward too
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_a_kept_alive_setpoint_moves_its_position_target_on(flavour):
+    """When the leader's telemetry is late, every follower's last setpoint is sent again.
+    On PX4 each carries its own position as a target (where it is half a cycle on): sent
+    again as it was, a target left behind would pull the follower back, so it is moved on
+    at the setpoint's velocity to the time it is sent. ArduCopter's, velocity alone, go
+    again as they were."""
+    got = {}
+
+    def stop_when(sim, station):
+        m = station.manager
+        if m.formation_start is not None and sim.t > m.formation_start + 3.0:
+            got["manager"] = m
+            return True
+        return False
+
+    fly_offline(short(seconds=10.0), flavour=flavour, stop_when=stop_when)
+    m = got["manager"]
+    now = m._last_cycle + 0.3
+    sent = dict(m._keep_alive(now))
+    assert sent.keys() == m._follower_out.keys() and len(sent) == 4
+    for sysid, first in m._follower_out.items():
+        again = sent[sysid]
+        if flavour == "ardupilot":
+            assert again is first
+            continue
+        a, b = first.message(), again.message()
+        assert a.type_mask & IGNORE_POS == 0 and b.type_mask == a.type_mask
+        for p, v in (("x", "vx"), ("y", "vy"), ("z", "vz")):
+            moved = getattr(a, p) + getattr(a, v) * 0.3
+            assert getattr(b, p) == pytest.approx(moved, abs=1e-4), (sysid, p)
+        assert (b.vx, b.vy, b.vz) == (a.vx, a.vy, a.vz)
+        assert b.time_boot_ms > a.time_boot_ms
 
 
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])

@@ -81,12 +81,12 @@ def test_packed_payloads_frame_as_their_messages_do_signed_or_not():
                 assert packed.message().to_dict() == decoded[0].to_dict()
 
 
-_FLOATS = st.floats(-1e4, 1e4, width=32)
+_FLOATS = st.floats(-1e4, 1e4)  # float64, rounded to float32 on the wire
 _ROW = st.tuples(
     st.integers(1, 255),
     st.tuples(_FLOATS, _FLOATS, _FLOATS),  # velocity
     st.none() | st.tuples(_FLOATS, _FLOATS, _FLOATS),  # acceleration
-    st.none() | st.floats(-math.pi, math.pi),  # yaw
+    st.none() | st.floats(-math.pi, math.pi) | st.just(math.inf),  # yaw (inf: none)
     st.none() | st.tuples(_FLOATS, _FLOATS, _FLOATS),  # position
 )
 
