@@ -37,6 +37,22 @@ def short(mission=PAPER, seconds=20.0, **kw):
     return replace(mission, leader=leader, **kw)
 
 
+def manager_in_formation(seconds: float, flavour: str = "ardupilot"):
+    """The GCS's manager ``seconds`` into the formation of a short straight leg, flown
+    offline (the flight stopped there)."""
+    got = {}
+
+    def stop_when(sim, station):
+        m = station.manager
+        if m.formation_start is not None and sim.t > m.formation_start + seconds:
+            got["manager"] = m
+            return True
+        return False
+
+    fly_offline(short(seconds=10.0), flavour=flavour, stop_when=stop_when)
+    return got["manager"]
+
+
 class Recorder:
     """on_frame hook: per-frame history of every simulated vehicle and of the manager."""
 
@@ -558,17 +574,7 @@ def test_a_scripted_leader_flown_by_velocity_is_held_to_its_scripts_altitude():
     """ArduCopter's scripted leader is flown by velocity, its altitude held by the GCS: 1/s
     on its height off the script's (its sample brought to now), at most 0.5 m/s either
     way, and none while its telemetry is stale (Manager._climb)."""
-    got = {}
-
-    def stop_when(sim, station):
-        m = station.manager
-        if m.formation_start is not None and sim.t > m.formation_start + 2.0:
-            got["manager"] = m
-            return True
-        return False
-
-    fly_offline(short(seconds=10.0), stop_when=stop_when)
-    m = got["manager"]
+    m = manager_in_formation(2.0)
     leader = copy.copy(m.fleet.leader)
     leader.local_vel = np.zeros(3)
     now = leader.sample_at
@@ -594,17 +600,7 @@ def test_a_kept_alive_setpoint_moves_its_position_target_on(flavour):
     again as it was, a target left behind would pull the follower back, so it is moved on
     at the setpoint's velocity to the time it is sent. ArduCopter's, velocity alone, go
     again as they were."""
-    got = {}
-
-    def stop_when(sim, station):
-        m = station.manager
-        if m.formation_start is not None and sim.t > m.formation_start + 3.0:
-            got["manager"] = m
-            return True
-        return False
-
-    fly_offline(short(seconds=10.0), flavour=flavour, stop_when=stop_when)
-    m = got["manager"]
+    m = manager_in_formation(3.0, flavour)
     now = m._last_cycle + 0.3
     sent = dict(m._keep_alive(now))
     assert sent.keys() == m._follower_out.keys() and len(sent) == 4
