@@ -631,16 +631,17 @@ class Manager:
         rows = np.array(sending)
         valid = cmd.valid[rows]
         vel = np.where(valid[:, None], cmd.vel[rows], 0.0)
-        nan = np.full((len(rows), 3), math.nan)
-        acc = accel[rows] if self.params.accel_feedforward else nan
+        acc = accel[rows] if self.params.accel_feedforward else math.nan
         acc = np.where(valid[:, None], acc, math.nan)
         yaw = np.where(valid, cmd.yaw[rows], math.nan)
-        fast = self.gcs.telemetry_rate >= POSITION_TARGET_RATE
-        flown_from = np.array(
-            [fast and not self._dialect(self.followers[i]).holds_path for i in sending]
-        )
-        pos = local[rows] + vel * (0.5 / self.gcs.telemetry_rate)  # a cycle per leader sample
-        pos[~(valid & flown_from)] = math.nan
+        pos = np.full((len(rows), 3), math.nan)
+        if self.gcs.telemetry_rate >= POSITION_TARGET_RATE:
+            flown_from = valid & np.array(
+                [not self._dialect(self.followers[i]).holds_path for i in sending]
+            )
+            # half a cycle on: a cycle runs on each of the leader's samples
+            lead = 0.5 / self.gcs.telemetry_rate
+            pos[flown_from] = local[rows[flown_from]] + vel[flown_from] * lead
         targets = np.array([self.followers[i].sysid for i in sending])
         msgs = ap.velocity_setpoints(targets, self._ms(now), vel, acc, yaw, pos)
         self._moving_targets = _MovingTargets(targets, vel, acc, yaw, pos, now, msgs)
@@ -655,7 +656,7 @@ class Manager:
         times the distance (1.4 m/s after 0.5 s at 3 m/s)."""
         again: dict[int, Message | Packed] = {}
         last = self._moving_targets
-        if last is not None:
+        if last is not None and np.isfinite(last.pos).any():
             sent = zip(last.targets.tolist(), last.msgs, strict=True)
             current = np.array([self._follower_out.get(t) is m for t, m in sent])
             moving = current & np.isfinite(last.pos).all(axis=1)
