@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from gcs import safety
 from gcs.safety import Limits, assign, filter_commands
 
 # d_s = min_separation 0.7 + margin 0.2; the defaults of mission/model.py
@@ -58,12 +59,18 @@ def test_a_formation_turning_as_one_is_left_alone():
 
 def test_a_follower_flying_at_the_hovering_leader_closes_no_faster_than_it_can_stop():
     pos = [[0, 0, -3], [-2.0, 0, -3]]
-    out = run_filter(pos, [[0, 0, 0], [1.5, 0, 0]], [1], [[3.0, 0.0]])
+    out = run_filter(pos, [[0, 0, 0], [0.5, 0, 0]], [1], [[3.0, 0.0]])
     # it may close the 1.1 m gap at the speed it can stop from within it; blocked, it is
     # offered half what it lost again to its right (east) and goes round
     allowed = stop_speed(2.0 - 0.9)
     np.testing.assert_allclose(out.vel[0, 0], allowed, atol=1e-9)
     np.testing.assert_allclose(out.vel[0, 1], 0.5 * (3.0 - allowed), atol=1e-9)
+    assert out.changed[0] and out.nearest[0] == 2.0
+    # flying at it faster than that already (1.5 m/s), its command leads the vehicle's
+    # lag: slower than allowed by as much again
+    out = run_filter(pos, [[0, 0, 0], [1.5, 0, 0]], [1], [[3.0, 0.0]])
+    np.testing.assert_allclose(out.vel[0, 0], allowed - (1.5 - allowed), atol=1e-9)
+    np.testing.assert_allclose(out.vel[0, 1], 0.5 * (3.0 - (2 * allowed - 1.5)), atol=1e-9)
     assert out.changed[0] and out.nearest[0] == 2.0
 
 
@@ -72,12 +79,14 @@ def test_two_followers_head_on_each_give_way_and_both_keep_right():
     vel = [[0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]]
     out = run_filter(pos, vel, [1, 2], [[0, 2.0], [0, -2.0]])
     # each closes on the other, as it flies now (1 m/s), at no more than half the speed
-    # one can stop from within the gap: here each must open
+    # one can stop from within the gap: here each must open; and as each flies at the
+    # other faster than that already, by as much again (its command leads its lag)
     half = 0.5 * stop_speed(2.0 - 0.9)
-    np.testing.assert_allclose(out.vel[:, 1], [half - 1.0, 1.0 - half], atol=1e-9)
+    opening = half - 1.0 - (1.0 - (half - 1.0))
+    np.testing.assert_allclose(out.vel[:, 1], [opening, -opening], atol=1e-9)
     # blocked, each sidesteps to its own right with half what it lost: east-bound to the
     # south, west-bound to the north, and they pass
-    lost = 2.0 - (half - 1.0)
+    lost = 2.0 - opening
     np.testing.assert_allclose(out.vel[:, 0], [-0.5 * lost, 0.5 * lost], atol=1e-9)
 
 
@@ -102,6 +111,18 @@ def nearest_approach(rel_pos, rel_vel, horizon, steps=3000):
     return float(np.min(np.linalg.norm(rel_pos[None, :] + rel_vel[None, :] * t, axis=1)))
 
 
+def nearest_turning(rel_pos, rel_vel, rel_cmd, horizon, lag, steps=3000):
+    """The nearest a pair comes in ``horizon`` s while each vehicle's velocity turns from
+    the one reported to its command with a first-order ``lag`` s: v' = (c − v) / lag in
+    steps of dt, v_n = c + (v_0 − c)(1 − dt / lag)^n, summed into positions (independent
+    of the module's closed form)."""
+    dt = horizon / steps
+    decay = (1.0 - dt / lag) ** np.arange(steps)[:, None]
+    v = rel_cmd[None, :] + (rel_vel - rel_cmd)[None, :] * decay
+    p = rel_pos[None, :] + np.vstack([np.zeros((1, 2)), np.cumsum(v * dt, axis=0)])
+    return float(np.min(np.linalg.norm(p, axis=1)))
+
+
 @settings(max_examples=200, deadline=None)
 @given(
     st.lists(
@@ -111,19 +132,24 @@ def nearest_approach(rel_pos, rel_vel, horizon, steps=3000):
     st.lists(st.tuples(st.floats(-4, 4), st.floats(-4, 4)), min_size=6, max_size=6),
 )  # fmt: skip
 def test_no_pair_on_a_collision_course_no_change_and_every_limit_kept(vehicles, wanted):
-    """Where no pair of a follower's is inside d_s or on its way there within the horizon
-    (on the velocities reported, or the ones about to be commanded), its command is
-    untouched. Where its command is changed, it keeps every pair's closing limit
-    whenever a command on a 0.1 m/s grid can, and is never worse than asked when none
-    can."""
+    """Where no pair of a follower's is inside d_s or on its way there (on the velocities
+    reported, the ones about to be commanded, or turning from the first to the second
+    as a vehicle answers a command, with the reaction time as its lag) before it could
+    stop at the closing speed allowed (the horizon at least), its command is untouched.
+    The others count as commanded by the law, and where the filter changed some, as
+    changed too (its first pass). Where its command is changed, it keeps every pair's
+    closing limit (raised by as much as the velocity it flies breaks it) whenever a
+    command on a 0.1 m/s grid can, and is never worse than asked when none can. Pairs
+    are looked for at any range."""
     pos = np.array([[x, y, -3.0] for x, y, _, _ in vehicles])
     vel = np.array([[vx, vy, 0.0] for _, _, vx, vy in vehicles])
     n = len(pos)
     rows = np.arange(1, n)
     cmd = np.array(wanted[: n - 1], float)
     out = run_filter(pos, vel, rows, cmd)
-    intent = vel[:, :2].copy()
-    intent[rows] = cmd
+    active = np.ones(n - 1, bool)
+    first = safety._filter(pos, vel, rows, cmd, active, LIMITS, None, None, (cmd,))[0]
+    views = [cmd] + ([first.vel] if first.changed.any() else [])
     grid = np.stack(np.meshgrid(np.linspace(-8, 8, 161), np.linspace(-8, 8, 161)), -1)
     grid = grid.reshape(-1, 2)
     for k, i in enumerate(rows):
@@ -131,20 +157,32 @@ def test_no_pair_on_a_collision_course_no_change_and_every_limit_kept(vehicles, 
         for j in range(n):
             rel = pos[j, :2] - pos[i, :2]
             d = float(np.hypot(*rel))
-            if j == i or d >= LIMITS.reach or d <= 1e-6:
+            if j == i or d <= 1e-6:
                 continue
-            on_course = (
-                d <= 0.9
-                or min(
-                    nearest_approach(rel, vel[j, :2] - vel[i, :2], LIMITS.horizon),
-                    nearest_approach(rel, intent[j] - intent[i], LIMITS.horizon),
+            gap = d - 0.9
+            horizon = max(LIMITS.horizon, gap / stop_speed(gap)) if gap > 0 else LIMITS.horizon
+            on_course = d <= 0.9
+            for view in views:
+                theirs = vel[j, :2] if j == 0 else view[j - 1]
+                on_course |= (
+                    min(
+                        nearest_approach(rel, vel[j, :2] - vel[i, :2], horizon),
+                        nearest_approach(rel, theirs - cmd[k], horizon),
+                        nearest_turning(
+                            rel,
+                            vel[j, :2] - vel[i, :2],
+                            theirs - cmd[k],
+                            horizon,
+                            LIMITS.reaction,
+                        ),
+                    )
+                    < 0.9 - 1e-3
                 )
-                < 0.9 - 1e-3
-            )
             if on_course:
                 normals.append(-rel / d)
                 w = 0.5 if j in rows else 1.0
-                bounds.append(normals[-1] @ vel[j, :2] - w * stop_speed(d - 0.9))
+                bound = normals[-1] @ vel[j, :2] - w * stop_speed(d - 0.9)
+                bounds.append(bound + max(bound - normals[-1] @ vel[i, :2], 0.0))
         if not normals:
             assert not out.changed[k]
             continue
