@@ -192,9 +192,19 @@ def _filter(
     )
     ks, js, dist, rel = _neighbours(pos, rows, active & known[rows], known, limits, reach)
     np.minimum.at(nearest, ks, dist)
-    apart = dist > 1e-6  # a vehicle at the very same point gives no direction
-    ks, js, dist, rel = ks[apart], js[apart], dist[apart], rel[apart]
     i = rows[ks]
+    # and each pair only as far as its own closing could: no faster than the largest
+    # difference of the velocities its two fly (a turn's lies between its ends')
+    closing = np.hypot(*(vel[js, :2] - vel[i, :2]).T)
+    for theirs in seen:
+        closing = np.maximum(closing, np.hypot(*(theirs[js] - intent[i]).T))
+    gap = dist - d_s
+    keep = (dist > 1e-6) & (  # a vehicle at the very same point gives no direction
+        (dist <= limits.reach)  # backing off (below) keeps clear of every one in range
+        | (gap <= closing * h)
+        | (gap <= closing * limits.reaction + closing * closing / (2.0 * limits.brake))
+    )
+    ks, js, dist, rel, i = ks[keep], js[keep], dist[keep], rel[keep], i[keep]
     course = dist <= d_s
     same = judged is not None and np.array_equal(judged.ks, ks) and np.array_equal(judged.js, js)
     if same:
@@ -216,26 +226,26 @@ def _filter(
     for w, (mine, theirs) in enumerate(ways):
         if same and w < 3:
             continue  # judged in the first pass
-        maybe = ~course & differs[w]
+        idx = np.flatnonzero(~course & differs[w])
+        mine = tuple(x[idx] for x in mine)
+        theirs = tuple(x[idx] for x in theirs)
         if len(ks) > MANY:
             # the exact closest approach flying straight on at the end velocities bounds
             # the sampled one from below, less how far the turn to them strays from that
-            # (at most lag × |end − start| each): only the pairs it puts inside the
-            # separation are sampled
-            stray = lag * (np.hypot(*(mine[1] - mine[0]).T) + np.hypot(*(theirs[1] - theirs[0]).T))
-            maybe &= (
-                _closest_exact(rel, mine[1], mine[2], theirs[1], theirs[2], ahead_for) - stray < d_s
+            # (|end − start| × lag (1 − e^(−t/lag)) each, t as long as it flies): only
+            # the pairs it puts inside the separation are sampled
+            horizon = ahead_for[idx]
+            stray = sum(
+                np.hypot(*(x[1] - x[0]).T) * _turned(np.minimum(horizon, x[2]), lag)
+                for x in (mine, theirs)
             )
-        course[maybe] = (
-            _closest(
-                rel[maybe],
-                tuple(x[maybe] for x in mine),
-                tuple(x[maybe] for x in theirs),
-                ahead_for[maybe],
-                lag,
+            near = (
+                _closest_exact(rel[idx], mine[1], mine[2], theirs[1], theirs[2], horizon) - stray
+                < d_s
             )
-            < d_s
-        )
+            idx = idx[near]
+            mine, theirs = tuple(x[near] for x in mine), tuple(x[near] for x in theirs)
+        course[idx] = _closest(rel[idx], mine, theirs, ahead_for[idx], lag) < d_s
     grew = np.ones(m, dtype=bool)  # followers with pairs on a course the first pass had not
     if same:
         grew[:] = False
@@ -415,8 +425,14 @@ def _flown(
     ``lag`` s, stopped after ``until`` (P,) s. The velocity at t' is end + (start − end)
     e^(−t'/lag): so far, start · r + end · (t' − r), with r = lag (1 − e^(−t'/lag))."""
     flying = np.minimum(t, until[:, None])[:, :, None]  # (P, S, 1)
-    turned = lag * -np.expm1(-flying / lag) if lag > 0.0 else np.zeros_like(flying)
+    turned = _turned(flying, lag)
     return start[:, None, :] * turned + end[:, None, :] * (flying - turned)
+
+
+def _turned(t: np.ndarray, lag: float) -> np.ndarray:
+    """r = lag (1 − e^(−t/lag)) for the times ``t`` s: how much of a velocity change a
+    first-order ``lag`` s has not yet made, integrated over t (0 with no lag), s."""
+    return lag * -np.expm1(-t / lag) if lag > 0.0 else np.zeros_like(t)
 
 
 def _closest_exact(
