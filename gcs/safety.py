@@ -23,8 +23,9 @@ vehicle's lag (a jerk-limited autopilot goes on accelerating the way it was for 
 second; followed to the letter, the limit leaves the vehicle ever that much too fast,
 and in a ring of ten crossing through its centre two came within 0.07 m on the
 simulator). No safe
-command is faster than ``top_speed``: the nearest point of the limits inside that
-circle (outside it, scaled down to it afterwards, a command would leave the limits).
+changed command is faster than ``top_speed``: the nearest point of the limits inside
+that circle (outside it, scaled down to it afterwards, a command would leave the
+limits; boxed in, inside the 16-gon within it).
 
 A pair counts when it is inside d_s, or would come within d_s, flying as below, before
 it could stop at v_stop (within max(``horizon``, g / v_stop(g)) s): as it flies now; as
@@ -98,8 +99,10 @@ class Filtered:
 class Limits:
     """What the filter keeps: ``separation`` d_s, m; ``horizon`` how far ahead a pair's
     course is judged, s; ``reach`` the horizontal range others count from, m;
-    ``reaction`` and ``brake`` the vehicles' response time, s, and braking, m/s²;
-    ``top_speed`` the fastest a follower may be sent, m/s (no safe command is faster)."""
+    ``reaction`` and ``brake`` the vehicles' response time, s (also the lag they turn
+    to a new command with), and braking, m/s²; ``top_speed`` the fastest a follower may
+    be sent, m/s (no changed command is faster). ``horizon`` and ``reach`` are the least:
+    a pair is judged for as long as it needs to stop, from as far as it could close."""
 
     separation: float
     horizon: float
@@ -165,7 +168,7 @@ def _filter(
     if planned is not None:
         known_plan = np.all(np.isfinite(planned), axis=1)
         intent[known_plan] = planned[known_plan]
-    seen = []  # what each is about to fly as the others see it, and for how long
+    seen = []  # what each is about to fly as the others see it, one per view
     for view in views:
         theirs = intent.copy()
         theirs[rows[active]] = view[active]
@@ -183,9 +186,13 @@ def _filter(
     # a pair counts while it would come within d_s before it could stop at the closing
     # speed allowed (each flying as below; the configured horizon at least), so from as
     # far as the fastest closing (no more than twice the widest spread of velocities
-    # about their mean) could bring it in that time
+    # about their mean) could bring it in that time. Not quite: once one of a pair has
+    # stopped at its slot the other closes at its own speed, which beyond ``reach`` is
+    # not looked for (keeping it, 254 followers in their slots took 3 times as long)
     ways_of = np.concatenate([vel[known, :2], intent[known], *(x[known] for x in seen)])
-    spread = 2.0 * float(np.max(np.hypot(*(ways_of - ways_of.mean(axis=0)).T), initial=0.0))
+    spread = 0.0
+    if len(ways_of):
+        spread = 2.0 * float(np.max(np.hypot(*(ways_of - ways_of.mean(axis=0)).T)))
     reach = max(
         limits.reach,
         d_s + max(spread * h, _stop_gap(spread, limits.reaction, limits.brake)),
@@ -202,7 +209,7 @@ def _filter(
     keep = (dist > 1e-6) & (  # a vehicle at the very same point gives no direction
         (dist <= limits.reach)  # backing off (below) keeps clear of every one in range
         | (gap <= closing * h)
-        | (gap <= closing * limits.reaction + closing * closing / (2.0 * limits.brake))
+        | (gap <= _stop_gap(closing, limits.reaction, limits.brake))
     )
     ks, js, dist, rel, i = ks[keep], js[keep], dist[keep], rel[keep], i[keep]
     course = dist <= d_s
@@ -321,7 +328,7 @@ def _filter(
 
 @dataclass(frozen=True)
 class _Judged:
-    """What the first pass found: every pair (k (P,), j (P,)) in range, which of them were
+    """What the first pass found: the pairs it judged (k (P,), j (P,)), which of them were
     on a course (P,), and each follower's solution then (its safe command, whether it
     was stuck, and the others and normals it was kept from), by follower row k."""
 
@@ -443,7 +450,8 @@ def _closest_exact(
     their_times: np.ndarray,
     horizon: float | np.ndarray,
 ) -> np.ndarray:
-    """``_closest`` over the whole horizon, not at its samples (so never larger), m: each
+    """``_closest`` of straight ways (each flying one velocity) over the whole horizon, not
+    at its samples (so never larger), m: each
     pair's offset moves linearly between the instants either stops, so its least norm
     on each of those (at most three) pieces is a projection."""
     t1 = np.minimum(np.minimum(my_times, their_times), horizon)
@@ -466,7 +474,7 @@ def _closest_exact(
     return best
 
 
-def _stop_gap(speed: float, reaction: float, brake: float) -> float:
+def _stop_gap(speed: float | np.ndarray, reaction: float, brake: float) -> float | np.ndarray:
     """The gap a vehicle closing at ``speed`` m/s needs to stop within (the inverse of
     ``_stop_speed``), m."""
     return speed * reaction + speed * speed / (2.0 * brake)
@@ -485,7 +493,7 @@ def _closest_feasible(
 ) -> np.ndarray:
     """The 2-vector closest to ``v`` with normals @ x ≥ bounds (rows, unit normals) and no
     faster than ``top``; where no vector meets them all (a vehicle boxed in), the one
-    within ``top`` that breaks the worst of them least.
+    within ``top`` (within the 16-gon inside it) that breaks the worst of them least.
 
     The nearest point of a convex set of half-planes and a disc is ``v`` itself, or on
     one line (its foot), two (their vertex), the circle (``v`` scaled to it) or a line

@@ -4,6 +4,8 @@ point-mass vehicles with a velocity lag flying the worst cases under it."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
+from unittest.mock import patch
 
 import numpy as np
 import pytest
@@ -97,6 +99,45 @@ def test_a_follower_boxed_in_gets_the_least_bad_command():
     assert np.all(np.isfinite(out.vel)) and out.changed[0]
 
 
+def test_no_changed_command_is_faster_than_the_top_speed():
+    """The nearest point of the limits inside the circle of the top speed: on a line and
+    the circle where the limit's own foot is too fast; boxed in (no point inside meets the
+    limits), the least broken one within it."""
+    north = np.array([[1.0, 0.0]])
+    safe = safety._closest_feasible(np.array([0.0, 4.0]), north, np.array([3.0]), 4.0)
+    np.testing.assert_allclose(safe, [3.0, math.sqrt(7.0)], atol=1e-9)  # not (3, 4)
+    boxed = safety._closest_feasible(np.array([0.0, 0.0]), north, np.array([6.0]), 5.0)
+    assert math.hypot(*boxed) <= 5.0 + 1e-9 and boxed[0] >= 5.0 * math.cos(math.pi / 16) - 1e-6
+    # through the filter: a follower that must open from a vehicle closing fast on it is
+    # sent no faster than the top speed
+    top = replace(LIMITS, top_speed=2.0)
+    pos, vel = np.array([[0, 0, -3], [-1.5, 0, -3.0]]), np.array([[-4.0, 0, 0], [0, 0, 0.0]])
+    out = filter_commands(pos, vel, np.array([1]), np.array([[1.0, 0.0]]), np.ones(1, bool), top)
+    assert out.changed[0] and math.hypot(*out.vel[0]) <= 2.0 + 1e-9
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.floats(-5, 5), st.floats(-5, 5), st.floats(-2, 2), st.floats(-2, 2)),
+        min_size=2, max_size=6,
+    ),
+    st.lists(st.tuples(st.floats(-4, 4), st.floats(-4, 4)), min_size=6, max_size=6),
+)  # fmt: skip
+def test_the_screen_for_many_vehicles_changes_no_command(vehicles, wanted):
+    """The k-d tree and the exact closest approach (used above ``MANY`` pairs) give the
+    commands the plain ways do."""
+    pos = np.array([[x, y, -3.0] for x, y, _, _ in vehicles])
+    vel = np.array([[vx, vy, 0.0] for _, _, vx, vy in vehicles])
+    rows = np.arange(1, len(pos))
+    cmd = np.array(wanted[: len(pos) - 1], float)
+    plain = run_filter(pos, vel, rows, cmd)
+    with patch.object(safety, "MANY", 0):
+        screened = run_filter(pos, vel, rows, cmd)
+    np.testing.assert_allclose(screened.vel, plain.vel, atol=1e-9)
+    np.testing.assert_array_equal(screened.changed, plain.changed)
+
+
 def test_vehicles_far_apart_vertically_or_unknown_or_inactive_do_not_count():
     pos = [[0, 0, -3], [-1.0, 0, -6], [np.nan, np.nan, np.nan]]
     out = run_filter(pos, np.zeros((3, 3)), [1, 2], [[3.0, 0.0], [1.0, 0.0]])
@@ -153,7 +194,7 @@ def test_no_pair_on_a_collision_course_no_change_and_every_limit_kept(vehicles, 
     grid = np.stack(np.meshgrid(np.linspace(-8, 8, 161), np.linspace(-8, 8, 161)), -1)
     grid = grid.reshape(-1, 2)
     for k, i in enumerate(rows):
-        normals, bounds = [], []
+        normals, bounds, first_pass = [], [], []
         for j in range(n):
             rel = pos[j, :2] - pos[i, :2]
             d = float(np.hypot(*rel))
@@ -161,10 +202,10 @@ def test_no_pair_on_a_collision_course_no_change_and_every_limit_kept(vehicles, 
                 continue
             gap = d - 0.9
             horizon = max(LIMITS.horizon, gap / stop_speed(gap)) if gap > 0 else LIMITS.horizon
-            on_course = d <= 0.9
-            for view in views:
+            on_course = [d <= 0.9] * len(views)
+            for v, view in enumerate(views):
                 theirs = vel[j, :2] if j == 0 else view[j - 1]
-                on_course |= (
+                on_course[v] |= (
                     min(
                         nearest_approach(rel, vel[j, :2] - vel[i, :2], horizon),
                         nearest_approach(rel, theirs - cmd[k], horizon),
@@ -178,11 +219,19 @@ def test_no_pair_on_a_collision_course_no_change_and_every_limit_kept(vehicles, 
                     )
                     < 0.9 - 1e-3
                 )
-            if on_course:
+            if any(on_course):
                 normals.append(-rel / d)
                 w = 0.5 if j in rows else 1.0
                 bound = normals[-1] @ vel[j, :2] - w * stop_speed(d - 0.9)
                 bounds.append(bound + max(bound - normals[-1] @ vel[i, :2], 0.0))
+                first_pass.append(on_course[0])
+        # the first pass (the second view) on its own: on the law's commands alone
+        if not any(first_pass):
+            assert not first.changed[k]
+        else:
+            a, b = np.array(normals)[first_pass], np.array(bounds)[first_pass]
+            if np.any(np.all(grid @ a.T - b >= -1e-9, axis=1)):
+                assert np.all(a @ first.vel[k] >= b - 1e-6), a @ first.vel[k] - b
         if not normals:
             assert not out.changed[k]
             continue

@@ -256,13 +256,17 @@ def test_a_turn_strays_from_the_straight_way_no_further_than_the_screen_allows(
 ):
     """The screen for many vehicles: the closest approach of two vehicles turning from
     one velocity to another (a first-order lag) is never nearer than the exact one flying
-    straight at the velocities they turn to, less lag × the change of each."""
+    straight at the velocities they turn to, less how far each turns while it flies."""
     m0, m1, o0, o1 = (np.array([v], float) for v in (mine_from, mine_to, theirs_from, theirs_to))
     turning = safety._closest(
         np.array([rel]), (m0, m1, np.array([t1])), (o0, o1, np.array([t2])), h, lag
     )[0]
     straight = safety._closest_exact(np.array([rel]), m1, np.array([t1]), o1, np.array([t2]), h)[0]
-    stray = lag * (np.linalg.norm(m1 - m0) + np.linalg.norm(o1 - o0))
+    # as far as each turns in the time it flies: |Δv| lag (1 − e^(−t/lag))
+    stray = sum(
+        np.linalg.norm(end - start) * lag * (1 - math.exp(-min(h, until) / lag))
+        for start, end, until in ((m0, m1, t1), (o0, o1, t2))
+    )
     assert straight - stray <= turning + 1e-9
     # and the turn is flown as a first-order lag: its velocity reaches 63 % of the change
     # after lag s (a finite difference of the way flown)
