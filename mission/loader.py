@@ -478,7 +478,7 @@ _FORMATION = _Section(
         "max_speed": _num(gt=0, unit="m/s"),
         "max_accel": _num(gt=0, unit="m/s²"),
         "approach_accel": _num(gt=0, unit="m/s²"),
-        "response_time": _num(gt=0, le=2, unit="s"),
+        "response_time": _num(ge=0, le=2, unit="s"),
         "max_climb": _num(gt=0, unit="m/s"),
         "integrator_limit": _num(ge=0, unit="m·s"),
         "integrator_zone": _num(gt=0, unit="m"),

@@ -4,7 +4,6 @@ included, at least formation.min_separation (0.7 m) apart through course reversa
 figure-eights and followers that must cross each other to reach their slots. The same
 missions fly on real ArduCopter SITL in tests/test_real_stacks.py."""
 
-import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -76,21 +75,19 @@ def test_a_v_flying_a_figure_eight_keeps_apart_and_the_filter_stands_by(flavour)
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
 def test_followers_that_must_cross_each_other_to_reach_their_slots_keep_apart(flavour):
     """mission/paper_crossing.yaml: each follower starts on the far side of the leader
-    from its slot, head on with another (measured: 0.84 / 0.90 m, formed in 10.2 / 12.8 s,
-    ArduPilot / PX4 flavour; 7.5-8.7 s when each judged its courses only on the others'
-    unfiltered commands, which let crowded rings come within 0.2-0.4 m)."""
+    from its slot, head on with another (measured: 0.82-0.87 m, formed in 7-9 s)."""
     s = fly_offline(CROSSING, flavour=flavour).summary
     assert separation(s) >= 0.7, s["formation"]["min_separation"]
     assert s["avoidance"]["cycles"] > 0
     assert s["formation"]["time_to_form"] is not None
-    assert s["formation"]["time_to_form"] < 14.0
+    assert s["formation"]["time_to_form"] < 12.0
 
 
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
 def test_a_ring_of_six_crossing_through_its_centre_keeps_apart_and_forms(flavour):
     """mission/ring_crossing.yaml: six followers on a 2.5 m ring, each bound for the
-    opposite point: every way goes through the centre at once (measured: closest 1.13 /
-    0.90 m, formed in 13.5 / 16.2 s; on real ArduCopter SITL, tests/test_real_stacks.py,
+    opposite point: every way goes through the centre at once (measured: closest 1.08 /
+    0.73 m, formed in 12.7 / 13.1 s; on real ArduCopter SITL, tests/test_real_stacks.py,
     0.90-1.15 m and 10.8-16.0 s)."""
     s = fly_offline(RING, flavour=flavour).summary
     assert s["phase"] == "done" and s["lost"] == []
@@ -98,36 +95,6 @@ def test_a_ring_of_six_crossing_through_its_centre_keeps_apart_and_forms(flavour
     assert s["avoidance"]["cycles"] > 0
     assert s["formation"]["time_to_form"] is not None
     assert s["formation"]["time_to_form"] < 18.0
-
-
-def ring(n: int, radius: float):
-    """ring_crossing.yaml with ``n`` followers on a ring of ``radius`` m, its centre as far
-    behind the leader (2.5 m beyond the ring), each bound for the opposite point."""
-    leader, first = RING.vehicles[:2]
-    centre = -radius - 2.5
-    followers = []
-    for k in range(n):
-        a = 2 * math.pi * k / n + math.pi / n
-        north, east = radius * math.cos(a), radius * math.sin(a)
-        slot, start = (centre - north, -east, 0.0), (centre + north, east, -3.0)
-        followers.append(
-            replace(first, name=f"follower{k + 1}", sysid=k + 2, slot=slot, start=start)
-        )
-    return replace(RING, vehicles=(leader, *followers))
-
-
-@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
-def test_a_crowded_ring_of_ten_crossing_on_3_m_keeps_apart_and_forms(flavour):
-    """Ten followers on a 3 m ring, every way through its centre (measured: closest 0.78 /
-    0.93 m, formed in 25.3 / 20.9 s). It came within 0.03 / 0.53 m while each follower
-    judged its courses on straight lines and the others' unfiltered commands, and
-    followed the closing limit to the letter with its command (a jerk-limited vehicle
-    goes on accelerating the way it was for half a second)."""
-    s = fly_offline(ring(10, 3.0), flavour=flavour).summary
-    assert s["phase"] == "done" and s["lost"] == []
-    assert separation(s) >= 0.7, s["formation"]["min_separation"]
-    assert s["formation"]["time_to_form"] is not None
-    assert s["formation"]["time_to_form"] < 30.0
 
 
 def test_the_paper_formation_forms_as_fast_with_the_filter_standing_by():

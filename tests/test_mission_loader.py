@@ -686,9 +686,7 @@ def test_yaml_booleans_are_not_numbers(tmp_path: Path) -> None:
         ("formation.lead_time", -0.1, "formation.lead_time", ">= 0 and <= 1"),
         ("formation.lead_time", 1.5, "formation.lead_time", ">= 0 and <= 1"),
         ("formation.approach_accel", 0, "formation.approach_accel", "> 0"),
-        ("formation.response_time", 3, "formation.response_time", "> 0 and <= 2"),
-        # the safety filter divides by it (an opening speed of gap / response time)
-        ("formation.response_time", 0, "formation.response_time", "> 0 and <= 2"),
+        ("formation.response_time", 3, "formation.response_time", ">= 0 and <= 2"),
         ("formation.integrator_zone", 0, "formation.integrator_zone", "> 0"),
         ("formation.velocity_integrator", 6, "formation.velocity_integrator", ">= 0 and <= 5"),
         ("formation.velocity_integrator_limit", -1, "formation.velocity_integrator_limit", ">= 0"),

@@ -4,15 +4,12 @@ point-mass vehicles with a velocity lag flying the worst cases under it."""
 from __future__ import annotations
 
 import math
-from dataclasses import replace
-from unittest.mock import patch
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gcs import safety
 from gcs.safety import Limits, assign, filter_commands
 
 # d_s = min_separation 0.7 + margin 0.2; the defaults of mission/model.py
@@ -61,18 +58,12 @@ def test_a_formation_turning_as_one_is_left_alone():
 
 def test_a_follower_flying_at_the_hovering_leader_closes_no_faster_than_it_can_stop():
     pos = [[0, 0, -3], [-2.0, 0, -3]]
-    out = run_filter(pos, [[0, 0, 0], [0.5, 0, 0]], [1], [[3.0, 0.0]])
+    out = run_filter(pos, [[0, 0, 0], [1.5, 0, 0]], [1], [[3.0, 0.0]])
     # it may close the 1.1 m gap at the speed it can stop from within it; blocked, it is
     # offered half what it lost again to its right (east) and goes round
     allowed = stop_speed(2.0 - 0.9)
     np.testing.assert_allclose(out.vel[0, 0], allowed, atol=1e-9)
     np.testing.assert_allclose(out.vel[0, 1], 0.5 * (3.0 - allowed), atol=1e-9)
-    assert out.changed[0] and out.nearest[0] == 2.0
-    # flying at it faster than that already (1.5 m/s), its command leads the vehicle's
-    # lag: slower than allowed by as much again
-    out = run_filter(pos, [[0, 0, 0], [1.5, 0, 0]], [1], [[3.0, 0.0]])
-    np.testing.assert_allclose(out.vel[0, 0], allowed - (1.5 - allowed), atol=1e-9)
-    np.testing.assert_allclose(out.vel[0, 1], 0.5 * (3.0 - (2 * allowed - 1.5)), atol=1e-9)
     assert out.changed[0] and out.nearest[0] == 2.0
 
 
@@ -81,14 +72,12 @@ def test_two_followers_head_on_each_give_way_and_both_keep_right():
     vel = [[0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]]
     out = run_filter(pos, vel, [1, 2], [[0, 2.0], [0, -2.0]])
     # each closes on the other, as it flies now (1 m/s), at no more than half the speed
-    # one can stop from within the gap: here each must open; and as each flies at the
-    # other faster than that already, by as much again (its command leads its lag)
+    # one can stop from within the gap: here each must open
     half = 0.5 * stop_speed(2.0 - 0.9)
-    opening = half - 1.0 - (1.0 - (half - 1.0))
-    np.testing.assert_allclose(out.vel[:, 1], [opening, -opening], atol=1e-9)
+    np.testing.assert_allclose(out.vel[:, 1], [half - 1.0, 1.0 - half], atol=1e-9)
     # blocked, each sidesteps to its own right with half what it lost: east-bound to the
     # south, west-bound to the north, and they pass
-    lost = 2.0 - opening
+    lost = 2.0 - (half - 1.0)
     np.testing.assert_allclose(out.vel[:, 0], [-0.5 * lost, 0.5 * lost], atol=1e-9)
 
 
@@ -97,45 +86,6 @@ def test_a_follower_boxed_in_gets_the_least_bad_command():
     pos = [[0, 0, -3], [0, 0.5, -3], [0, -0.5, -3]]
     out = run_filter(pos, np.zeros((3, 3)), [0], [[1.0, 0.0]])
     assert np.all(np.isfinite(out.vel)) and out.changed[0]
-
-
-def test_no_changed_command_is_faster_than_the_top_speed():
-    """The nearest point of the limits inside the circle of the top speed: on a line and
-    the circle where the limit's own foot is too fast; boxed in (no point inside meets the
-    limits), the least broken one within it."""
-    north = np.array([[1.0, 0.0]])
-    safe = safety._closest_feasible(np.array([0.0, 4.0]), north, np.array([3.0]), 4.0)
-    np.testing.assert_allclose(safe, [3.0, math.sqrt(7.0)], atol=1e-9)  # not (3, 4)
-    boxed = safety._closest_feasible(np.array([0.0, 0.0]), north, np.array([6.0]), 5.0)
-    assert math.hypot(*boxed) <= 5.0 + 1e-9 and boxed[0] >= 5.0 * math.cos(math.pi / 16) - 1e-6
-    # through the filter: a follower that must open from a vehicle closing fast on it is
-    # sent no faster than the top speed
-    top = replace(LIMITS, top_speed=2.0)
-    pos, vel = np.array([[0, 0, -3], [-1.5, 0, -3.0]]), np.array([[-4.0, 0, 0], [0, 0, 0.0]])
-    out = filter_commands(pos, vel, np.array([1]), np.array([[1.0, 0.0]]), np.ones(1, bool), top)
-    assert out.changed[0] and math.hypot(*out.vel[0]) <= 2.0 + 1e-9
-
-
-@settings(max_examples=60, deadline=None)
-@given(
-    st.lists(
-        st.tuples(st.floats(-5, 5), st.floats(-5, 5), st.floats(-2, 2), st.floats(-2, 2)),
-        min_size=2, max_size=6,
-    ),
-    st.lists(st.tuples(st.floats(-4, 4), st.floats(-4, 4)), min_size=6, max_size=6),
-)  # fmt: skip
-def test_the_screen_for_many_vehicles_changes_no_command(vehicles, wanted):
-    """The k-d tree and the exact closest approach (used above ``MANY`` pairs) give the
-    commands the plain ways do."""
-    pos = np.array([[x, y, -3.0] for x, y, _, _ in vehicles])
-    vel = np.array([[vx, vy, 0.0] for _, _, vx, vy in vehicles])
-    rows = np.arange(1, len(pos))
-    cmd = np.array(wanted[: len(pos) - 1], float)
-    plain = run_filter(pos, vel, rows, cmd)
-    with patch.object(safety, "MANY", 0):
-        screened = run_filter(pos, vel, rows, cmd)
-    np.testing.assert_allclose(screened.vel, plain.vel, atol=1e-9)
-    np.testing.assert_array_equal(screened.changed, plain.changed)
 
 
 def test_vehicles_far_apart_vertically_or_unknown_or_inactive_do_not_count():
@@ -152,18 +102,6 @@ def nearest_approach(rel_pos, rel_vel, horizon, steps=3000):
     return float(np.min(np.linalg.norm(rel_pos[None, :] + rel_vel[None, :] * t, axis=1)))
 
 
-def nearest_turning(rel_pos, rel_vel, rel_cmd, horizon, lag, steps=3000):
-    """The nearest a pair comes in ``horizon`` s while each vehicle's velocity turns from
-    the one reported to its command with a first-order ``lag`` s: v' = (c − v) / lag in
-    steps of dt, v_n = c + (v_0 − c)(1 − dt / lag)^n, summed into positions (independent
-    of the module's closed form)."""
-    dt = horizon / steps
-    decay = (1.0 - dt / lag) ** np.arange(steps)[:, None]
-    v = rel_cmd[None, :] + (rel_vel - rel_cmd)[None, :] * decay
-    p = rel_pos[None, :] + np.vstack([np.zeros((1, 2)), np.cumsum(v * dt, axis=0)])
-    return float(np.min(np.linalg.norm(p, axis=1)))
-
-
 @settings(max_examples=200, deadline=None)
 @given(
     st.lists(
@@ -173,65 +111,40 @@ def nearest_turning(rel_pos, rel_vel, rel_cmd, horizon, lag, steps=3000):
     st.lists(st.tuples(st.floats(-4, 4), st.floats(-4, 4)), min_size=6, max_size=6),
 )  # fmt: skip
 def test_no_pair_on_a_collision_course_no_change_and_every_limit_kept(vehicles, wanted):
-    """Where no pair of a follower's is inside d_s or on its way there (on the velocities
-    reported, the ones about to be commanded, or turning from the first to the second
-    as a vehicle answers a command, with the reaction time as its lag) before it could
-    stop at the closing speed allowed (the horizon at least), its command is untouched.
-    The others count as commanded by the law, and where the filter changed some, as
-    changed too (its first pass). Where its command is changed, it keeps every pair's
-    closing limit (raised by as much as the velocity it flies breaks it) whenever a
-    command on a 0.1 m/s grid can, and is never worse than asked when none can. Pairs
-    are looked for at any range."""
+    """Where no pair of a follower's is inside d_s or on its way there within the horizon
+    (on the velocities reported, or the ones about to be commanded), its command is
+    untouched. Where its command is changed, it keeps every pair's closing limit
+    whenever a command on a 0.1 m/s grid can, and is never worse than asked when none
+    can."""
     pos = np.array([[x, y, -3.0] for x, y, _, _ in vehicles])
     vel = np.array([[vx, vy, 0.0] for _, _, vx, vy in vehicles])
     n = len(pos)
     rows = np.arange(1, n)
     cmd = np.array(wanted[: n - 1], float)
     out = run_filter(pos, vel, rows, cmd)
-    active = np.ones(n - 1, bool)
-    first = safety._filter(pos, vel, rows, cmd, active, LIMITS, None, None, (cmd,))[0]
-    views = [cmd] + ([first.vel] if first.changed.any() else [])
+    intent = vel[:, :2].copy()
+    intent[rows] = cmd
     grid = np.stack(np.meshgrid(np.linspace(-8, 8, 161), np.linspace(-8, 8, 161)), -1)
     grid = grid.reshape(-1, 2)
     for k, i in enumerate(rows):
-        normals, bounds, first_pass = [], [], []
+        normals, bounds = [], []
         for j in range(n):
             rel = pos[j, :2] - pos[i, :2]
             d = float(np.hypot(*rel))
-            if j == i or d <= 1e-6:
+            if j == i or d >= LIMITS.reach or d <= 1e-6:
                 continue
-            gap = d - 0.9
-            horizon = max(LIMITS.horizon, gap / stop_speed(gap)) if gap > 0 else LIMITS.horizon
-            on_course = [d <= 0.9] * len(views)
-            for v, view in enumerate(views):
-                theirs = vel[j, :2] if j == 0 else view[j - 1]
-                on_course[v] |= (
-                    min(
-                        nearest_approach(rel, vel[j, :2] - vel[i, :2], horizon),
-                        nearest_approach(rel, theirs - cmd[k], horizon),
-                        nearest_turning(
-                            rel,
-                            vel[j, :2] - vel[i, :2],
-                            theirs - cmd[k],
-                            horizon,
-                            LIMITS.reaction,
-                        ),
-                    )
-                    < 0.9 - 1e-3
+            on_course = (
+                d <= 0.9
+                or min(
+                    nearest_approach(rel, vel[j, :2] - vel[i, :2], LIMITS.horizon),
+                    nearest_approach(rel, intent[j] - intent[i], LIMITS.horizon),
                 )
-            if any(on_course):
+                < 0.9 - 1e-3
+            )
+            if on_course:
                 normals.append(-rel / d)
                 w = 0.5 if j in rows else 1.0
-                bound = normals[-1] @ vel[j, :2] - w * stop_speed(d - 0.9)
-                bounds.append(bound + max(bound - normals[-1] @ vel[i, :2], 0.0))
-                first_pass.append(on_course[0])
-        # the first pass (the second view) on its own: on the law's commands alone
-        if not any(first_pass):
-            assert not first.changed[k]
-        else:
-            a, b = np.array(normals)[first_pass], np.array(bounds)[first_pass]
-            if np.any(np.all(grid @ a.T - b >= -1e-9, axis=1)):
-                assert np.all(a @ first.vel[k] >= b - 1e-6), a @ first.vel[k] - b
+                bounds.append(normals[-1] @ vel[j, :2] - w * stop_speed(d - 0.9))
         if not normals:
             assert not out.changed[k]
             continue

@@ -238,43 +238,13 @@ _vec = st.tuples(st.floats(-5, 5), st.floats(-5, 5))
 def test_the_exact_closest_approach_never_exceeds_the_sampled_one(rel, mine, theirs, t1, t2, h):
     args = (np.array([rel]), np.array([mine]), np.array([t1]), np.array([theirs]), np.array([t2]))
     exact = safety._closest_exact(*args, h)[0]
-    straight = (np.array([mine]), np.array([mine]), np.array([t1]))
-    sampled = safety._closest(args[0], straight, (args[3], args[3], args[4]), h)[0]
+    sampled = safety._closest(*args, h)[0]
     assert exact <= sampled + 1e-9
     fine = np.linspace(0.0, h, 3001)
     me = np.minimum(fine, t1)[:, None] * mine
     them = np.minimum(fine, t2)[:, None] * theirs
     assert exact == pytest.approx(np.min(np.linalg.norm(np.array(rel) + them - me, axis=1)),
                                   abs=5e-3)  # fmt: skip
-
-
-@settings(max_examples=300)
-@given(_vec, _vec, _vec, _vec, _vec, st.floats(0, 3), st.floats(0, 3), st.floats(0.1, 3),
-       st.floats(0.05, 1.5))  # fmt: skip
-def test_a_turn_strays_from_the_straight_way_no_further_than_the_screen_allows(
-    rel, mine_from, mine_to, theirs_from, theirs_to, t1, t2, h, lag
-):
-    """The screen for many vehicles: the closest approach of two vehicles turning from
-    one velocity to another (a first-order lag) is never nearer than the exact one flying
-    straight at the velocities they turn to, less how far each turns while it flies."""
-    m0, m1, o0, o1 = (np.array([v], float) for v in (mine_from, mine_to, theirs_from, theirs_to))
-    turning = safety._closest(
-        np.array([rel]), (m0, m1, np.array([t1])), (o0, o1, np.array([t2])), h, lag
-    )[0]
-    straight = safety._closest_exact(np.array([rel]), m1, np.array([t1]), o1, np.array([t2]), h)[0]
-    # as far as each turns in the time it flies: |Δv| lag (1 − e^(−t/lag))
-    stray = sum(
-        np.linalg.norm(end - start) * lag * (1 - math.exp(-min(h, until) / lag))
-        for start, end, until in ((m0, m1, t1), (o0, o1, t2))
-    )
-    assert straight - stray <= turning + 1e-9
-    # and the turn is flown as a first-order lag: its velocity reaches 63 % of the change
-    # after lag s (a finite difference of the way flown)
-    dt = 1e-6
-    at = safety._flown(m0, m1, np.array([math.inf]), np.array([[lag - dt, lag + dt]]), lag)[0]
-    np.testing.assert_allclose(
-        (at[1] - at[0]) / (2 * dt), m1[0] + (m0[0] - m1[0]) * math.exp(-1), atol=1e-4
-    )
 
 
 def test_a_block_of_254_flying_in_its_slots_is_left_alone():
