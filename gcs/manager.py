@@ -656,10 +656,11 @@ class Manager:
         times the distance (1.4 m/s after 0.5 s at 3 m/s)."""
         again: dict[int, Message | Packed] = {}
         last = self._moving_targets
-        if last is not None and np.isfinite(last.pos).any():
+        targeted = np.zeros(0, dtype=bool) if last is None else np.isfinite(last.pos).all(axis=1)
+        if targeted.any():
             sent = zip(last.targets.tolist(), last.msgs, strict=True)
             current = np.array([self._follower_out.get(t) is m for t, m in sent])
-            moving = current & np.isfinite(last.pos).all(axis=1)
+            moving = current & targeted
             if moving.any():
                 pos = last.pos[moving] + last.vel[moving] * (now - last.at)
                 msgs = ap.velocity_setpoints(
