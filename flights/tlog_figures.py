@@ -58,6 +58,8 @@ HOLD = 3.0
 GRID_RATE = 50.0
 #: Window of the lower envelope that maps vehicle time onto the tlog clock, s.
 ENVELOPE_WINDOW = 4.0
+#: The pace (vehicle seconds per tlog second) is taken over windows this long, s.
+PACE_WINDOW = 5.0
 #: The leader's velocity is averaged over this window, centred, for its course, s.
 COURSE_WINDOW = 0.5
 # SET_POSITION_TARGET_LOCAL_NED type_mask: velocity used (a formation setpoint, where
@@ -78,6 +80,8 @@ class Track:
     t: np.ndarray = field(default_factory=lambda: np.zeros(0))
     pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     vel: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    #: Each sample's own time (``time_boot_ms``), s.
+    boot: np.ndarray = field(default_factory=lambda: np.zeros(0))
     origin: tuple[float, float, float] | None = None  # lat deg, lon deg, alt m
     #: What ``origin`` came from: "GPS_GLOBAL_ORIGIN" or "HOME_POSITION".
     origin_source: str | None = None
@@ -208,7 +212,7 @@ def _place_samples(tr: Track, rows: list) -> None:
             window.popleft()
         envelope[k] = lag[window[0]]
     tr.t = boot + envelope
-    tr.pos, tr.vel = pos, vel
+    tr.pos, tr.vel, tr.boot = pos, vel, boot
     delay = recv - tr.t
     tr.max_delay = float(np.max(delay))
     tr.p99_delay = float(np.quantile(delay, 0.99))
@@ -237,6 +241,7 @@ def figures(
     tolerance: float = TOLERANCE,
     hold: float = HOLD,
     gcs_sysid: int | None = None,
+    formed: float | None = None,
 ) -> dict:
     """The formation figures of a scripted-leader flight, from its tlog alone (see module doc).
 
@@ -244,7 +249,10 @@ def figures(
     ``phases`` (label, start, end, rms, peak, rms_all, peak_all, mean_speed),
     ``min_separation`` (distance, t, between), ``max_error_kept`` and
     ``followers`` (rms, peak once formed), ``origin_sources`` (what each vehicle's origin
-    came from). Raises TlogFiguresError when a vehicle
+    came from), ``paces`` (each vehicle's :func:`pace` over the phase) and ``pace`` (the
+    slowest). The figures "once formed" count from ``formed`` (s into the phase) where it
+    is given, to compare them with another count's over the same samples, else from the
+    tlog's own time to form. Raises TlogFiguresError when a vehicle
     has no positions or no origin, or the phase never started.
     """
     leader_v = mission.leader_vehicle
@@ -275,13 +283,32 @@ def figures(
     yaw = [y for (ty, y) in log.tracks[leader_v.sysid].yaw if ty <= t[0]]
     out = track_figures(
         t - start, common, vels, yaw[-1] if yaw else mission.leader.heading, mission,
-        tolerance=tolerance, hold=hold,
+        tolerance=tolerance, hold=hold, formed=formed,
     )  # fmt: skip
     out["formation_start"] = start
     out["max_sample_delay"] = max(tr.max_delay for tr in log.tracks.values())
     out["p99_sample_delay"] = max(tr.p99_delay for tr in log.tracks.values())
     out["origin_sources"] = {v.name: log.tracks[v.sysid].origin_source for v in mission.vehicles}
+    paces = {v.name: pace(log.tracks[v.sysid], t[0], t[-1]) for v in mission.vehicles}
+    out["pace"] = min(paces.values()) if paces else None
+    out["paces"] = paces
     return out
+
+
+def pace(tr: Track, lo: float, hi: float, window: float = PACE_WINDOW) -> float:
+    """How fast the vehicle's clock ran against the tlog's (the GCS's time) between tlog
+    times ``lo`` and ``hi``: its own seconds per tlog second over the slowest ``window``
+    (1.0 when it kept up; a simulator that cannot keep up with the speedup it was asked
+    for runs below 1, and every timeout the GCS counts then comes early for it)."""
+    sel = (tr.t >= lo) & (tr.t <= hi)
+    t, boot = tr.t[sel], tr.boot[sel]
+    if len(t) < 2 or t[-1] - t[0] < window:
+        return 1.0 if len(t) < 2 else float((boot[-1] - boot[0]) / (t[-1] - t[0]))
+    begin = np.arange(t[0], t[-1] - window + 1e-9, window / 2.0)
+    i0 = np.searchsorted(t, begin)
+    i1 = np.searchsorted(t, begin + window, side="right") - 1
+    ok = i1 > i0
+    return float(np.min((boot[i1[ok]] - boot[i0[ok]]) / (t[i1[ok]] - t[i0[ok]])))
 
 
 def track_figures(
@@ -293,14 +320,16 @@ def track_figures(
     *,
     tolerance: float = TOLERANCE,
     hold: float = HOLD,
+    formed: float | None = None,
 ) -> dict:
     """The formation figures of vehicles' tracks on a grid of GRID_RATE.
 
     ``rel`` (T,) s into the formation phase; ``common[sysid]`` (T, 3) positions in
     the common frame, NED m, and ``vels[sysid]`` (T, 3) velocities, NED m/s (NaN
     where unknown); ``heading`` the leader's yaw as the phase starts, rad (its frame
-    until its course is trusted). Returns the keys of :func:`figures` but
-    ``max_sample_delay``, ``p99_sample_delay`` and ``origin_sources``.
+    until its course is trusted); ``formed`` as in :func:`figures`. Returns the keys of
+    :func:`figures` but ``max_sample_delay``, ``p99_sample_delay``, ``origin_sources``
+    and the paces.
     """
     leader_v = mission.leader_vehicle
     followers = list(mission.followers)
@@ -317,8 +346,9 @@ def track_figures(
     if mission.formation.reassign:
         targets = _assigned(where, targets)
     err = np.linalg.norm(targets - where, axis=2)
-    formed = _time_to_form(rel, err, tolerance, hold)
-    after = rel >= formed if formed is not None else np.zeros(len(rel), dtype=bool)
+    found = _time_to_form(rel, err, tolerance, hold)
+    since = found if formed is None else formed
+    after = rel >= since if since is not None else np.zeros(len(rel), dtype=bool)
     names = [v.name for v in mission.vehicles]
     speeds = np.stack([np.hypot(vels[s_][:, 0], vels[s_][:, 1]) for s_ in sysids], axis=1)
     phases = []
@@ -350,7 +380,7 @@ def track_figures(
     k = int(np.argmin(dist.min(axis=(1, 2))))
     i, j = np.unravel_index(int(np.argmin(dist[k])), (n, n))
     return {
-        "time_to_form": formed,
+        "time_to_form": found,
         "max_error_kept": _peak(err[after]),
         "phases": phases,
         "followers": {

@@ -56,6 +56,12 @@ class Flight:
     status: int
     output: str
     folder: Path
+    mission: Path
+
+    def figures_formed_at(self, formed: float) -> dict:
+        """The tlog's figures with "once formed" counted from ``formed`` (s into the
+        phase) rather than from the tlog's own time to form."""
+        return figures(self.folder / "gcs.tlog", load_mission(self.mission), formed=formed)
 
     @property
     def gcs_log(self) -> str:
@@ -98,15 +104,46 @@ def fly(
 
     A PX4 flight that failed because one instance's own simulated sensors stopped (the
     GCS gives up its bring-up after ``gcs.prepare_timeout``) is flown once more, with a
-    warning naming the instance: that is PX4 SIH's fault, not the GCS's.
+    warning naming the instance: that is PX4 SIH's fault, not the GCS's. A flight whose
+    stack fell behind its speedup is flown once more, slower (:func:`_slower_if_behind`).
     """
     speedup, timeout = live(speedup), stretch(timeout)
     flight = _fly(folder, kind, mission, speedup, *extra, timeout=timeout)
     fault = sih_sensor_fault(folder) if kind == "px4-sih" and flight.status != 0 else None
-    if fault is None:
+    if fault is not None:
+        warnings.warn(f"PX4 SIH's sensors stopped ({fault}); flying again", stacklevel=2)
+        folder = folder / "again"
+        flight = _fly(folder, kind, mission, speedup, *extra, timeout=timeout)
+    return _slower_if_behind(
+        flight, kind, speedup,
+        lambda k: _fly(folder / "slower", kind, mission, k, *extra, timeout=timeout * speedup / k),
+    )  # fmt: skip
+
+
+#: A flight whose slowest vehicle's clock ran below this share of the GCS's clock
+#: (``flights.tlog_figures.pace``; 0.999-1.001 when the stack keeps up) is flown again.
+MIN_PACE = 0.95
+
+
+def _slower_if_behind(flight: Flight, kind: str, speedup: float, again) -> Flight:
+    """``flight``; or, where its stack could not keep up with the speedup it was asked for
+    (its slowest vehicle's clock below MIN_PACE of the GCS's over some 5 s), the same
+    flight once more by ``again(k)`` at half the speedup (at least 1x), with a warning.
+
+    The GCS counts every timeout and every figure in flight seconds of its own clock, wall
+    x speedup: a stack that falls behind (a lockstep PX4 on a busy machine) sees each
+    timeout come early and its samples spaced unevenly, which no vehicle flying at 1x
+    ever does. The second flight's figures are asserted as they come."""
+    pace = flight.figures.get("pace")
+    if pace is None or pace >= MIN_PACE or speedup <= 1.0:
         return flight
-    warnings.warn(f"PX4 SIH's sensors stopped ({fault}); flying again", stacklevel=2)
-    return _fly(folder / "again", kind, mission, speedup, *extra, timeout=timeout)
+    slower = max(1.0, speedup / 2.0)
+    warnings.warn(
+        f"{kind} kept only {pace:.3f} of the GCS's clock at {speedup:g}x "
+        f"({flight.figures['paces']}); flying again at {slower:g}x",
+        stacklevel=3,
+    )
+    return again(slower)
 
 
 def _fly(
@@ -127,12 +164,16 @@ def demo(runs: Path, kind: str, speedup: float, *extra: str, timeout: float = 36
     """``scripts/demo --vehicles KIND`` (python -m flights.demo): the paper's flight and its
     run folder under ``runs`` (``speedup`` and ``timeout`` as in :func:`fly`)."""
     speedup, timeout = live(speedup), stretch(timeout)
-    proc = subprocess.run(
-        [sys.executable, "-m", "flights.demo", "--vehicles", kind, "--speedup", f"{speedup:g}",
-         "--runs", str(runs), *extra],
-        cwd=ROOT, capture_output=True, text=True, timeout=timeout,
-    )  # fmt: skip
-    return _flight(proc, (runs / "latest").resolve(), PAPER)
+
+    def run(k: float) -> Flight:
+        proc = subprocess.run(
+            [sys.executable, "-m", "flights.demo", "--vehicles", kind, "--speedup", f"{k:g}",
+             "--runs", str(runs), *extra],
+            cwd=ROOT, capture_output=True, text=True, timeout=timeout * speedup / k,
+        )  # fmt: skip
+        return _flight(proc, (runs / "latest").resolve(), PAPER)
+
+    return _slower_if_behind(run(speedup), kind, speedup, run)
 
 
 def _flight(proc: subprocess.CompletedProcess, folder: Path, mission: Path) -> Flight:
@@ -146,6 +187,7 @@ def _flight(proc: subprocess.CompletedProcess, folder: Path, mission: Path) -> F
         proc.returncode,
         output,
         folder,
+        mission,
     )
 
 
@@ -171,9 +213,12 @@ def assert_agrees_with_the_tlog(
     """The GCS's own per-phase RMS agree with the tlog's within ``tolerance`` m, its peaks
     within ``peak_tolerance`` (twice ``tolerance`` unless given); phases from ``until``
     (flight s) on are not compared. With ``kept`` False only the figures over every
-    sample (``rms_all``, ``peak_all``) are: the kept ones start where each count found
-    the formation formed, which on a formation hovering about the 0.3 m threshold (PX4
-    SIH) can be seconds apart.
+    sample (``rms_all``, ``peak_all``) are. The tlog's kept figures are counted from the
+    GCS's own time to form, so both are over the same samples: as the last follower comes
+    in its error falls fast, and the first kept sample of the two counts (a few
+    hundredths of a second apart) can differ by more than the tolerance; on a formation
+    hovering about the 0.3 m threshold (PX4 SIH) the two times to form can be seconds
+    apart, hence ``kept``.
 
     A peak is one sample: the GCS takes its samples at its control cycles (the leader's
     telemetry instants, followers brought to them at their own velocity), the tlog's
@@ -182,7 +227,9 @@ def assert_agrees_with_the_tlog(
     """
     peak_tolerance = 2.0 * tolerance if peak_tolerance is None else peak_tolerance
     mine = {p["segment"]: p for p in flight.summary["formation"]["phases"]}
-    for theirs in flight.figures["phases"]:
+    formed = flight.summary["formation"]["time_to_form"]
+    tlog = flight.figures if formed is None or not kept else flight.figures_formed_at(formed)
+    for theirs in tlog["phases"]:
         if until is not None and theirs["start"] >= until:
             continue
         p = mine.get(theirs["segment"])

@@ -92,15 +92,19 @@ def test_a_cpu_hog_beside_the_flight_changes_neither_the_flight_nor_its_figures(
             hog.kill()
             hog.wait()
     assert_paper_figures(summary["formation"])
+    formed = summary["formation"]["time_to_form"]
     theirs = figures(tmp_path / "gcs.tlog", load_mission(PAPER))
+    # the tlog's figures once formed from the GCS's own time to form, over the same samples
+    # (the first kept sample falls fast as the last follower comes in)
+    same = figures(tmp_path / "gcs.tlog", load_mission(PAPER), formed=formed)
     mine = {p["segment"]: p for p in summary["formation"]["phases"]}
     # RMS within 0.03 m; a peak is one sample, taken at the GCS's cycle instants and on
     # the tlog's 50 Hz grid: within 0.06 m (measured under this load: up to 0.031 m)
-    for p in theirs["phases"]:
+    for p in same["phases"]:
         for key, tol in (("rms", 0.03), ("peak", 0.06)):
             if p[key] is not None and mine[p["segment"]][key] is not None:
                 assert abs(p[key] - mine[p["segment"]][key]) <= tol, (p, mine[p["segment"]])
-    assert theirs["time_to_form"] == pytest.approx(summary["formation"]["time_to_form"], abs=0.3)
+    assert theirs["time_to_form"] == pytest.approx(formed, abs=0.3)
 
 
 def children(pid):
