@@ -19,8 +19,8 @@ slot (forward, right) of follower i (DESIGN.md, "The formation law"):
 5. what a real controller needs: horizontal speed and acceleration limits,
    the PI correction capped at the speed v a vehicle can stop from within |e|
    if it reacts after ``response_time`` τ and then brakes at ``approach_accel``
-   a (|e| = v τ + v²/2a), so a follower far from its slot arrives without
-   overshooting (no effect close to the slot, where K_p |e| is below it),
+   a (|e| = v τ + v²/2a; the error is taken ``lead_time`` ahead, item 7, so τ less
+   that), so a follower far from its slot arrives without overshooting,
    anti-windup (integration only within ``integrator_zone`` of the slot, none
    while the speed limit holds the command, and a bound), integrator reset when a
    follower (re)joins, non-finite input refused; optionally (``velocity_integrator``,
@@ -45,9 +45,12 @@ slot (forward, right) of follower i (DESIGN.md, "The formation law"):
    (``estimate_tau``), so one noisy sample does not re-trust a leader at rest;
 7. beyond the paper: the slot's acceleration
    d²p_i*/dt² = a_L + ψ̈ R J s_i − ψ̇² R s_i as an acceleration feedforward,
-   and an optional prediction of every state ``lead_time`` ahead (leader and
-   followers alike, so a steady formation is unchanged) to cover telemetry
-   latency; ``error`` is always against the slot now.
+   and a prediction of every state ``lead_time`` ahead (leader and followers
+   alike, so a steady formation is unchanged): the error the PI acts on is then
+   e + (v_slot − v_i) τ, a damping of the follower's velocity relative to its
+   slot, which a vehicle whose velocity lags its command (ArduCopter's 0.9 s
+   rise) needs not to overshoot its slot as it arrives; ``error`` is always
+   against the slot now.
 
 ψ̇_L is the filtered rate of change of the measured course, ψ̈ the filtered
 rate of change of ψ̇, a_L the filtered derivative of the leader's velocity
@@ -408,8 +411,9 @@ def step(
     correction = kp * err + ki * trial  # leader frame
     size = np.hypot(correction[:, 0], correction[:, 1])
     # approach: no faster than a vehicle that reacts after response_time and then brakes
-    # at approach_accel can stop from, d = v τ + v²/2a
-    a, tau_r = p.approach_accel, p.response_time
+    # at approach_accel can stop from, d = v τ + v²/2a; the error is already taken
+    # lead_time ahead, at the follower's own velocity, so that much of the reaction is in it
+    a, tau_r = p.approach_accel, max(p.response_time - tau, 0.0)
     cap = np.sqrt((a * tau_r) ** 2 + 2.0 * a * dist) - a * tau_r
     capped = size > cap
     correction[capped] *= (cap[capped] / size[capped])[:, None]

@@ -132,9 +132,9 @@ class Formation:
     #: Send the slot's acceleration as SET_POSITION_TARGET acceleration
     #: feedforward (DESIGN law item 7).
     accel_feedforward: bool = True
-    #: Predict the leader's state this far ahead to cover telemetry and
-    #: velocity-loop lag, s (0: no prediction).
-    lead_time: float = 0.0
+    #: Predict every state (leader and followers) this far ahead, s (0: no prediction):
+    #: the follower's velocity relative to its slot damps its approach.
+    lead_time: float = 0.15
     #: A scripted leader's course rate is fed forward averaged over a window this many
     #: seconds either side (a turn entered at once becomes a ramp across the entry), s.
     course_rate_window: float = 0.3

@@ -12,7 +12,8 @@ from gcs import formation as law
 from gcs.formation import Followers, FormationInputError, LawState, Leader
 from mission.model import Formation, Gains
 
-P = Formation()
+#: the law without the prediction (lead_time's own tests say what it adds)
+P = Formation(lead_time=0.0)
 #: the paper's law: the course followed at once (no rate limit, no filter)
 FREE = replace(P, course_max_rate=100.0, course_tau=0.0)
 SLOTS = np.array([[-1.0, -1.0, 0.0], [-2.0, -2.0, 0.0], [-1.0, 1.0, 0.0], [-2.0, 2.0, 0.0]])
@@ -257,6 +258,51 @@ def test_approach_speed_lets_a_lagging_vehicle_stop(dist):
     assert np.all(speed <= limit + 1e-9)
     assert np.allclose(speed, min(limit, p.forward.kp * dist))
     assert speed[0] * tau + speed[0] ** 2 / (2 * a) <= dist + 1e-9
+
+
+def test_approach_speed_counts_the_lead_in_the_reaction():
+    """With the state taken lead_time ahead, the cap's reaction time is response_time less
+    that: a follower at rest far from its slot closes at v with d = v (τ − lead) + v²/2a."""
+    p = replace(P, max_accel=1e3, max_speed=1e3, lead_time=0.2)
+    lp = np.array([0.0, 0.0, -3.0])
+    pos = on_slots(lp, 0.0) + np.array([3.0, 0.0, 0.0])
+    cmd, _ = law.step(p, LawState(), Leader(0.0, lp, np.zeros(3), 0.0), followers(pos))
+    a, tau = p.approach_accel, p.response_time - p.lead_time
+    limit = math.sqrt((a * tau) ** 2 + 2 * a * 3.0) - a * tau
+    assert np.allclose(np.linalg.norm(cmd.vel[:, :2], axis=1), limit)
+
+
+def _approach(p: Formation, lag: float) -> tuple[float, float]:
+    """A follower 3 m behind its slot (leader hovering), flown by a vehicle whose velocity
+    follows its command as a first-order lag of ``lag`` s, accelerating at most 2.5 m/s²:
+    (how far it overshoots its slot, m; when it first came within 0.3 m of it, s)."""
+    lp = np.array([0.0, 0.0, -3.0])
+    slots = np.array([[-2.0, 0.0, 0.0]])
+    pos, vel = np.array([[-5.0, 0.0, -3.0]]), np.zeros((1, 3))
+    state, dt, worst, reached = LawState(), 0.05, 0.0, math.inf
+    for k in range(300):
+        f = Followers(pos.copy(), vel.copy(), slots, np.array([True]))
+        cmd, state = law.step(p, state, Leader(k * dt, lp, np.zeros(3), 0.0), f)
+        dv = (cmd.vel - vel) * dt / lag
+        dv *= min(1.0, 2.5 * dt / max(np.linalg.norm(dv[0, :2]), 1e-12))
+        vel, pos = vel + dv, pos + (vel + dv) * dt
+        ahead = pos[0, 0] + 2.0
+        reached = min(reached, k * dt) if ahead > -0.3 else reached
+        worst = max(worst, ahead)
+    return worst, reached
+
+
+def test_the_lead_damps_a_lagging_follower_as_it_arrives():
+    """The default lead_time adds e' = (v_slot − v) τ to the error: a vehicle whose
+    velocity lags its command by 0.6 s (ArduCopter's takes about 0.9 s to 63 %) arrives
+    as soon as without it, and overshoots its slot by much less (the formation's first
+    leg on real ArduCopter: 0.25 m over, 0.077 m RMS without it)."""
+    undamped, reached0 = _approach(P, 0.6)
+    damped, reached = _approach(Formation(), 0.6)
+    assert Formation().lead_time > 0.0
+    assert undamped > 0.15
+    assert damped < 0.12
+    assert abs(reached - reached0) <= 0.1
 
 
 def test_a_plan_is_fed_forward_instead_of_the_measured_leader():
@@ -506,7 +552,7 @@ def test_lead_time_predicts_everyone_so_a_steady_formation_is_unchanged():
 
 def test_the_formation_frame_turns_no_faster_than_its_limit():
     """A hand-flown leader reversing at once swings the slots at course_max_rate, not at once."""
-    P = replace(Formation(), course_tau=0.0)
+    P = replace(Formation(), course_tau=0.0, lead_time=0.0)
     lp = np.array([0.0, 0.0, -3.0])
     state = LawState()
     cmd, state = law.step(
@@ -599,7 +645,7 @@ def test_the_course_filter_follows_a_turn_without_lag_and_smooths_a_noisy_veloci
 
 
 def test_course_weight_falls_from_one_at_trust_speed_to_zero_at_freeze_speed():
-    p = Formation()  # trust 1.0 m/s, freeze 0.5 m/s
+    p = Formation(lead_time=0.0)  # trust 1.0 m/s, freeze 0.5 m/s
     assert law.course_weight(p, 2.0) == 1.0
     assert law.course_weight(p, 1.0) == 1.0
     assert law.course_weight(p, 0.75) == pytest.approx(0.25)
