@@ -260,6 +260,17 @@ def _airborne(s: VehicleState) -> bool:
 
 
 @dataclass(frozen=True)
+class _DialectFlags:
+    """Each follower's dialect, by follower row: its flavours (``key``), its guided mode
+    number, ``Dialect.holds_path`` and ``Dialect.acceleration_feedforward``."""
+
+    key: tuple[str | None, ...]
+    guided: np.ndarray
+    holds_path: np.ndarray
+    acceleration_feedforward: np.ndarray
+
+
+@dataclass(frozen=True)
 class _MovingTargets:
     """A cycle's follower setpoints as packed (``ap.velocity_setpoints``' arguments, rows
     of ``targets``, the sysids) at ``at`` s, and the messages, so that a keep-alive can
@@ -342,6 +353,7 @@ class Manager:
         self.profile = None if self.external_leader else LeaderProfile(mission.leader)
         self.tasks = {v.sysid: _Task() for v in mission.vehicles}
         self.followers = [self.fleet.vehicles[v.sysid] for v in mission.followers]
+        self._follower_ids = [v.sysid for v in mission.followers]  # by follower row
         self.slots = np.array([v.slot for v in mission.followers], dtype=float).reshape(-1, 3)
         names = [v.name for v in mission.vehicles]
         self.metrics = FlightMetrics([v.name for v in mission.followers], names)
@@ -378,6 +390,7 @@ class Manager:
         self._leader_start: np.ndarray | None = None  # its local position at formation start
         self._follower_out: dict[int, Message | Packed] = {}
         self._moving_targets: _MovingTargets | None = None  # the last cycle's, to move on
+        self._flags: _DialectFlags | None = None  # the followers' dialects (_dialect_flags)
         self._params_out: list[Outgoing] = []  # PARAM_SETs of this tick
         #: Vehicles lost during the formation, by name; when each one's trouble began.
         self.lost: set[str] = set()
@@ -459,6 +472,20 @@ class Manager:
 
     def _dialect(self, s: VehicleState) -> ap.Dialect:
         return ap.dialect_for(s.flavour)
+
+    def _dialect_flags(self) -> _DialectFlags:
+        """What each follower's dialect says, as arrays by follower row (looked up again
+        only when a flavour changes: per follower per cycle it cost 0.5 ms at 254)."""
+        key = tuple(f.flavour for f in self.followers)
+        if self._flags is None or self._flags.key != key:
+            ds = [ap.dialect_for(k) for k in key]
+            self._flags = _DialectFlags(
+                key,
+                np.array([d.guided for d in ds], dtype=np.int64),
+                np.array([d.holds_path for d in ds], dtype=bool),
+                np.array([d.acceleration_feedforward for d in ds], dtype=bool),
+            )
+        return self._flags
 
     def _in_guided(self, s: VehicleState) -> bool:
         return s.custom_mode == self._dialect(s).guided
@@ -548,28 +575,36 @@ class Manager:
         # each sample brought forward to now by its age (from the instant it was taken,
         # gcs/fleet.py) at its own velocity: samples of different vehicles are taken at
         # different times, and the law and the figures compare positions of one instant
-        m = len(self.followers)
+        followers = self.followers
+        m = len(followers)
         pos = np.full((m, 3), math.nan)  # common frame
         local = np.full((m, 3), math.nan)  # each one's own local frame
         vel = np.zeros((m, 3))
         age = np.zeros(m)
         fresh = np.zeros(m, dtype=bool)
-        for i, f in enumerate(self.followers):
-            task = self.tasks[f.sysid]
+        guided = self._dialect_flags().guided
+        for i, (f, sysid) in enumerate(zip(followers, self._follower_ids, strict=True)):
+            task = self.tasks[sysid]
             ok = f.fresh(now, self.gcs.stale_timeout)
             if ok != (not task.stale):
                 task.stale = not ok
-                log.info("%s (%d) %s", f.name, f.sysid, "is stale" if task.stale else "rejoined")
-            common = f.common_pos
-            if common is not None:
-                pos[i] = common
-                local[i] = f.local_pos
-                vel[i] = f.local_vel
-                age[i] = _age(f, now)
+                log.info("%s (%d) %s", f.name, sysid, "is stale" if task.stale else "rejoined")
             fresh[i] = (
-                ok and task.step == Step.READY and f.armed and self._in_guided(f)
-                and f.sysid not in self.held and f.sysid not in self.operator_landed
+                ok and task.step == Step.READY and f.armed and f.custom_mode == guided[i]
+                and sysid not in self.held and sysid not in self.operator_landed
             )  # fmt: skip
+        # every placed sample at once (common_pos, _age): a row per follower cost more
+        placed = [
+            i for i, f in enumerate(followers)
+            if f.local_pos is not None and f.origin_offset is not None
+        ]  # fmt: skip
+        if placed:
+            at = [followers[i].sample_at for i in placed]
+            local[placed] = [followers[i].local_pos for i in placed]
+            pos[placed] = local[placed] + [followers[i].origin_offset for i in placed]
+            vel[placed] = [followers[i].local_vel for i in placed]
+            taken = np.array([math.nan if t is None else t for t in at])
+            age[placed] = np.nan_to_num(np.clip(now - taken, 0.0, MAX_EXTRAPOLATION))
         pos += vel * age[:, None]
         local += vel * age[:, None]
         if coast is None:
@@ -623,8 +658,8 @@ class Manager:
         towards its own last target. Only with telemetry of POSITION_TARGET_RATE or more.
         ``now``: the cycle's time, s."""
         sending = [
-            i for i, f in enumerate(self.followers)
-            if f.sysid not in self._rejoining and f.sysid not in self.operator_landed
+            i for i, sysid in enumerate(self._follower_ids)
+            if sysid not in self._rejoining and sysid not in self.operator_landed
         ]  # fmt: skip
         if not sending:
             return []
@@ -636,13 +671,11 @@ class Manager:
         yaw = np.where(valid, cmd.yaw[rows], math.nan)
         pos = np.full((len(rows), 3), math.nan)
         if self.gcs.telemetry_rate >= POSITION_TARGET_RATE:
-            flown_from = valid & np.array(
-                [not self._dialect(self.followers[i]).holds_path for i in sending]
-            )
+            flown_from = valid & ~self._dialect_flags().holds_path[rows]
             # half a cycle on: a cycle runs on each of the leader's samples
             lead = 0.5 / self.gcs.telemetry_rate
             pos[flown_from] = local[rows[flown_from]] + vel[flown_from] * lead
-        targets = np.array([self.followers[i].sysid for i in sending])
+        targets = np.array(self._follower_ids)[rows]
         msgs = ap.velocity_setpoints(targets, self._ms(now), vel, acc, yaw, pos)
         self._moving_targets = _MovingTargets(targets, vel, acc, yaw, pos, now, msgs)
         out = list(zip(targets.tolist(), msgs, strict=True))
@@ -738,7 +771,8 @@ class Manager:
         return s.drag.k if self._dialect(s).acceleration_feedforward else 0.0
 
     def _drags(self) -> np.ndarray:
-        return np.array([self._drag(f) for f in self.followers])
+        fed = self._dialect_flags().acceleration_feedforward
+        return np.array([f.drag.k if fed[i] else 0.0 for i, f in enumerate(self.followers)])
 
     def _plan(self, now: float) -> formation.LeaderPlan | None:
         """A scripted leader's commanded motion now (the profile's, with the correction

@@ -133,20 +133,27 @@ def filter_commands(
     apart = dist > 1e-6  # a vehicle at the very same point gives no direction
     ks, js, dist, rel = ks[apart], js[apart], dist[apart], rel[apart]
     i = rows[ks]
-    course = dist <= d_s
+    # how near a pair comes is the same seen from either of the two (the offset only
+    # changes sign): each pair of followers is judged once, as the first found sees it
+    _, one, both = np.unique(
+        np.minimum(i, js) * len(pos) + np.maximum(i, js), return_index=True, return_inverse=True
+    )
+    ui, uj, urel = i[one], js[one], rel[one]
+    judged = dist[one] <= d_s
     for mine, my_time, theirs, their_time in (
-        (vel[i, :2], now_for[i], vel[js, :2], now_for[js]),
-        (intent[i], then_for[i], intent[js], then_for[js]),
+        (vel[ui, :2], now_for[ui], vel[uj, :2], now_for[uj]),
+        (intent[ui], then_for[ui], intent[uj], then_for[uj]),
     ):
-        maybe = ~course
-        if len(ks) > MANY:
+        maybe = ~judged
+        if len(one) > MANY:
             # the exact closest approach bounds the sampled one from below: only the pairs
             # it puts inside the separation are sampled
-            maybe &= _closest_exact(rel, mine, my_time, theirs, their_time, h) < d_s
-        course[maybe] = (
-            _closest(rel[maybe], mine[maybe], my_time[maybe], theirs[maybe], their_time[maybe], h)
+            maybe &= _closest_exact(urel, mine, my_time, theirs, their_time, h) < d_s
+        judged[maybe] = (
+            _closest(urel[maybe], mine[maybe], my_time[maybe], theirs[maybe], their_time[maybe], h)
             < d_s
         )
+    course = judged[both.reshape(-1)]
     every = ks, js, dist, rel  # in range: what backing off (below) is kept from
     ks, js, dist, rel = ks[course], js[course], dist[course], rel[course]
     stuck = np.zeros(m, dtype=bool)
