@@ -110,15 +110,19 @@ class Sampled:
         return next((r for s, r in zip(self.times, self.rss, strict=True) if s >= t), self.rss[-1])
 
 
-def fly(n: int, minutes: float | None, workdir: Path, speedup: float = 1.0) -> dict:
-    """One live flight of a block of ``n``; returns its figures."""
+def fly(
+    n: int, minutes: float | None, workdir: Path, speedup: float = 1.0, tlog: bool = False
+) -> dict:
+    """One live flight of a block of ``n``; returns its figures. With ``tlog`` the GCS
+    records ``gcs_N.tlog`` in ``workdir`` (it then also writes every packet)."""
     mission = workdir / f"block_{n}.yaml"
     mission.write_text(yaml.safe_dump(block_mission(n, minutes), sort_keys=False))
     summary_path = workdir / f"summary_{n}.json"
     gcs_log = open(workdir / f"gcs_{n}.log", "w")  # noqa: SIM115 (the child's)
     gcs = subprocess.Popen(
         [sys.executable, "-m", "gcs", str(mission), "--listen", "udpin:127.0.0.1:0",
-         "--summary", str(summary_path), "--quiet", "--speedup", f"{speedup:g}"],
+         "--summary", str(summary_path), "--quiet", "--speedup", f"{speedup:g}",
+         *(["--tlog", str(workdir / f"gcs_{n}.tlog")] if tlog else [])],
         cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
     )  # fmt: skip
     port = None
@@ -199,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--counts", default="5,25,50,100,254", help="fleet sizes, comma separated")
     p.add_argument("--minutes", type=float, help="fly the loop this long (RSS flatness)")
     p.add_argument("--keep", metavar="DIR", help="keep missions, logs and summaries here")
+    p.add_argument("--tlog", action="store_true", help="the GCS records a tlog per flight")
     p.add_argument("--speedup", type=float, default=1.0,
                    help="both processes' clock (below 1: a machine too slow for the fleet at 1x; "
                    "CPU is then given per flight second)")  # fmt: skip
@@ -216,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     base = None
     for n in counts:
-        r = fly(n, args.minutes, workdir, args.speedup)
+        r = fly(n, args.minutes, workdir, args.speedup, args.tlog)
         per_vehicle = r["gcs_cores"] / n
         base = base if base is not None else per_vehicle
         c = r["cycle"]
