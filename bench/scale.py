@@ -203,7 +203,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--counts", default="5,25,50,100,254", help="fleet sizes, comma separated")
     p.add_argument("--minutes", type=float, help="fly the loop this long (RSS flatness)")
     p.add_argument("--keep", metavar="DIR", help="keep missions, logs and summaries here")
-    p.add_argument("--tlog", action="store_true", help="the GCS records a tlog per flight")
+    p.add_argument("--tlog", action="store_true",
+                   help="the GCS records a tlog per flight (its writes cost the GCS CPU: "
+                   "not comparable with runs without)")  # fmt: skip
     p.add_argument("--speedup", type=float, default=1.0,
                    help="both processes' clock (below 1: a machine too slow for the fleet at 1x; "
                    "CPU is then given per flight second)")  # fmt: skip

@@ -302,12 +302,19 @@ def pace(tr: Track, lo: float, hi: float, window: float = PACE_WINDOW) -> float:
     for runs below 1, and every timeout the GCS counts then comes early for it)."""
     sel = (tr.t >= lo) & (tr.t <= hi)
     t, boot = tr.t[sel], tr.boot[sel]
-    if len(t) < 2 or t[-1] - t[0] < window:
-        return 1.0 if len(t) < 2 else float((boot[-1] - boot[0]) / (t[-1] - t[0]))
-    begin = np.arange(t[0], t[-1] - window + 1e-9, window / 2.0)
+    if len(t) < 2:
+        return 1.0
+    whole = float((boot[-1] - boot[0]) / (t[-1] - t[0]))
+    if t[-1] - t[0] < window:
+        return whole
+    # windows every quarter window, the last ending at the last sample; a window whose
+    # samples span less than half of it (a gap in the telemetry) says nothing
+    begin = np.append(np.arange(t[0], t[-1] - window, window / 4.0), t[-1] - window)
     i0 = np.searchsorted(t, begin)
     i1 = np.searchsorted(t, begin + window, side="right") - 1
-    ok = i1 > i0
+    ok = (i1 > i0) & (t[i1] - t[i0] >= window / 2.0)
+    if not ok.any():
+        return whole
     return float(np.min((boot[i1[ok]] - boot[i0[ok]]) / (t[i1[ok]] - t[i0[ok]])))
 
 

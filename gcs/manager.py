@@ -115,6 +115,7 @@ PARAM_RETRY = 1.0
 PARAM_TRIES = 3
 #: Samples are brought forward to the cycle time by at most this much, s.
 MAX_EXTRAPOLATION = 0.5
+_UNKNOWN = np.full(3, math.nan)  # a velocity not reported
 #: On ArduCopter a scripted leader is flown by velocity, like the followers, so that when
 #: the GCS dies every vehicle stops the same way (Dialect.holds_path); its altitude is
 #: held by this gain times its height off the script's (1/s, ArduCopter's PSC_POSZ_P) ...
@@ -602,7 +603,10 @@ class Manager:
             at = [followers[i].sample_at for i in placed]
             local[placed] = [followers[i].local_pos for i in placed]
             pos[placed] = local[placed] + [followers[i].origin_offset for i in placed]
-            vel[placed] = [followers[i].local_vel for i in placed]
+            vel[placed] = [
+                _UNKNOWN if followers[i].local_vel is None else followers[i].local_vel
+                for i in placed
+            ]
             taken = np.array([math.nan if t is None else t for t in at])
             age[placed] = np.nan_to_num(np.clip(now - taken, 0.0, MAX_EXTRAPOLATION))
         pos += vel * age[:, None]

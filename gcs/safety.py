@@ -134,7 +134,8 @@ def filter_commands(
     ks, js, dist, rel = ks[apart], js[apart], dist[apart], rel[apart]
     i = rows[ks]
     # how near a pair comes is the same seen from either of the two (the offset only
-    # changes sign): each pair of followers is judged once, as the first found sees it
+    # changes sign; in exact arithmetic): each pair of followers is judged once, as the
+    # first found sees it
     _, one, both = np.unique(
         np.minimum(i, js) * len(pos) + np.maximum(i, js), return_index=True, return_inverse=True
     )

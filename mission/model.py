@@ -96,7 +96,8 @@ class Formation:
     #: Horizontal command acceleration limit, m/s².
     max_accel: float = 3.0
     #: A follower far from its slot closes in no faster than a vehicle that reacts after
-    #: ``response_time`` s and then brakes at ``approach_accel`` m/s² can stop from.
+    #: ``response_time`` s and then brakes at ``approach_accel`` m/s² can stop from (the
+    #: law's error already looks ``lead_time`` ahead, so its cap reacts after the rest).
     approach_accel: float = 2.0
     response_time: float = 0.7
     #: Vertical speed command limit, m/s.

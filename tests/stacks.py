@@ -108,16 +108,19 @@ def fly(
     stack fell behind its speedup is flown once more, slower (:func:`_slower_if_behind`).
     """
     speedup, timeout = live(speedup), stretch(timeout)
-    flight = _fly(folder, kind, mission, speedup, *extra, timeout=timeout)
-    fault = sih_sensor_fault(folder) if kind == "px4-sih" and flight.status != 0 else None
-    if fault is not None:
-        warnings.warn(f"PX4 SIH's sensors stopped ({fault}); flying again", stacklevel=2)
-        folder = folder / "again"
-        flight = _fly(folder, kind, mission, speedup, *extra, timeout=timeout)
+
+    def once(where: Path, k: float) -> Flight:
+        """The flight at ``k``x in ``where``, flown again where PX4 SIH's sensors stopped."""
+        flight = _fly(where, kind, mission, k, *extra, timeout=timeout * speedup / k)
+        fault = sih_sensor_fault(where) if kind == "px4-sih" and flight.status != 0 else None
+        if fault is None:
+            return flight
+        warnings.warn(f"PX4 SIH's sensors stopped ({fault}); flying again", stacklevel=3)
+        return _fly(where / "again", kind, mission, k, *extra, timeout=timeout * speedup / k)
+
     return _slower_if_behind(
-        flight, kind, speedup,
-        lambda k: _fly(folder / "slower", kind, mission, k, *extra, timeout=timeout * speedup / k),
-    )  # fmt: skip
+        once(folder, speedup), kind, speedup, lambda k: once(folder / "slower", k)
+    )
 
 
 #: A flight whose slowest vehicle's clock ran below this share of the GCS's clock
@@ -214,7 +217,7 @@ def assert_agrees_with_the_tlog(
     within ``peak_tolerance`` (twice ``tolerance`` unless given); phases from ``until``
     (flight s) on are not compared. With ``kept`` False only the figures over every
     sample (``rms_all``, ``peak_all``) are. The tlog's kept figures are counted from the
-    GCS's own time to form, so both are over the same samples: as the last follower comes
+    GCS's own time to form, so both start at the same instant: as the last follower comes
     in its error falls fast, and the first kept sample of the two counts (a few
     hundredths of a second apart) can differ by more than the tolerance; on a formation
     hovering about the 0.3 m threshold (PX4 SIH) the two times to form can be seconds
@@ -238,7 +241,7 @@ def assert_agrees_with_the_tlog(
         for key in keys:
             tol = peak_tolerance if key.startswith("peak") else tolerance
             if p[key] is None or theirs[key] is None:
-                continue  # formed in this phase by one count and not yet by the other
+                continue  # formed in this phase by one count and not yet by the other (kept=False)
             assert abs(p[key] - theirs[key]) <= tol, (theirs["label"], key, p, theirs)
 
 

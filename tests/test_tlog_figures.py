@@ -34,6 +34,15 @@ def test_the_pace_is_the_slowest_stretch_of_the_phase():
     assert pace(track(t, boot), 35.0, 60.0) == pytest.approx(1.0)
 
 
+def test_a_gap_in_the_telemetry_is_no_pace():
+    """Windows whose samples span under half of one say nothing (two samples either side
+    of a gap); with none left the pace is over the whole phase, never an error."""
+    t = np.concatenate((np.arange(0.0, 10.0, 0.05), np.arange(14.0, 30.0, 0.05)))
+    assert pace(track(t, t), 0.0, 30.0) == pytest.approx(1.0)
+    sparse = np.array([0.0, 5.5, 11.0])
+    assert pace(track(sparse, 0.9 * sparse), 0.0, 11.0) == pytest.approx(0.9)
+
+
 def test_the_figures_once_formed_count_from_the_time_given():
     """One follower 0.25 m off its slot for the first 5 s, then in it: formed at once by
     the tlog's own count (within 0.3 m), so its first leg's RMS counts the offset; counted
