@@ -100,6 +100,7 @@ class Tlog:
     #: Tlog time of the first velocity setpoint the GCS sent to a follower, s.
     formation_start: float | None
     t0: float  # Unix time of the first record, s
+    path: str = ""  # where it was read from
 
 
 def read_tlog(path: str | Path, sysids: list[int], followers: list[int], gcs_sysid: int = 255):
@@ -173,7 +174,17 @@ def read_tlog(path: str | Path, sysids: list[int], followers: list[int], gcs_sys
             tr.origin, tr.origin_source = reported[sysid], "GPS_GLOBAL_ORIGIN"
         elif sysid in homes:
             tr.origin, tr.origin_source = homes[sysid], "HOME_POSITION"
-    return Tlog(tracks, start, t0 or 0.0)
+    return Tlog(tracks, start, t0 or 0.0, str(path))
+
+
+def read_flight(path: str | Path, mission: Mission, gcs_sysid: int | None = None) -> Tlog:
+    """``read_tlog`` for ``mission``'s vehicles and GCS (its own sysid unless given)."""
+    return read_tlog(
+        path,
+        [v.sysid for v in mission.vehicles],
+        [v.sysid for v in mission.followers],
+        mission.gcs.sysid if gcs_sysid is None else gcs_sysid,
+    )
 
 
 def _place_samples(tr: Track, rows: list) -> None:
@@ -235,7 +246,7 @@ def interp(t: np.ndarray, times: np.ndarray, values: np.ndarray) -> np.ndarray:
 
 
 def figures(
-    path: str | Path,
+    source: str | Path | Tlog,
     mission: Mission,
     *,
     tolerance: float = TOLERANCE,
@@ -243,7 +254,9 @@ def figures(
     gcs_sysid: int | None = None,
     formed: float | None = None,
 ) -> dict:
-    """The formation figures of a scripted-leader flight, from its tlog alone (see module doc).
+    """The formation figures of a scripted-leader flight, from its tlog alone (see module doc):
+    ``source`` is the tlog's path, or the tlog as :func:`read_flight` read it (to count
+    its figures more than one way without reading it again).
 
     Returns ``time_to_form`` (s after the formation phase starts, None if never),
     ``phases`` (label, start, end, rms, peak, rms_all, peak_all, mean_speed),
@@ -256,13 +269,8 @@ def figures(
     has no positions or no origin, or the phase never started.
     """
     leader_v = mission.leader_vehicle
-    followers = list(mission.followers)
-    log = read_tlog(
-        path,
-        [v.sysid for v in mission.vehicles],
-        [v.sysid for v in followers],
-        mission.gcs.sysid if gcs_sysid is None else gcs_sysid,
-    )
+    log = source if isinstance(source, Tlog) else read_flight(source, mission, gcs_sysid)
+    path = log.path
     if log.formation_start is None:
         raise TlogFiguresError(f"{path}: the GCS never sent a follower a velocity setpoint")
     for v in mission.vehicles:

@@ -21,7 +21,7 @@ import yaml
 from pace import live, stretch
 
 from flights.fleets import StackNotFound, find_arducopter, find_px4
-from flights.tlog_figures import figures
+from flights.tlog_figures import Tlog, figures, read_flight
 from mission.loader import load_mission
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -57,11 +57,12 @@ class Flight:
     output: str
     folder: Path
     mission: Path
+    log: Tlog  # the tlog as read for ``figures``
 
     def figures_formed_at(self, formed: float) -> dict:
         """The tlog's figures with "once formed" counted from ``formed`` (s into the
         phase) rather than from the tlog's own time to form."""
-        return figures(self.folder / "gcs.tlog", load_mission(self.mission), formed=formed)
+        return figures(self.log, load_mission(self.mission), formed=formed)
 
     @property
     def gcs_log(self) -> str:
@@ -184,13 +185,16 @@ def _flight(proc: subprocess.CompletedProcess, folder: Path, mission: Path) -> F
     output = proc.stdout[-4000:] + proc.stderr[-4000:]
     summary = folder / "summary.json"
     assert summary.exists(), f"no summary in {folder} ({proc.returncode}): {output}"
+    flown = load_mission(mission)
+    log = read_flight(folder / "gcs.tlog", flown)
     return Flight(
         json.loads(summary.read_text()),
-        figures(folder / "gcs.tlog", load_mission(mission)),
+        figures(log, flown),
         proc.returncode,
         output,
         folder,
         mission,
+        log,
     )
 
 

@@ -18,7 +18,7 @@ from conftest import assert_paper_figures
 from pace import live, stretch
 
 from flights.run import fly_offline
-from flights.tlog_figures import figures
+from flights.tlog_figures import figures, read_flight
 from mission.loader import load_mission
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -93,10 +93,11 @@ def test_a_cpu_hog_beside_the_flight_changes_neither_the_flight_nor_its_figures(
             hog.wait()
     assert_paper_figures(summary["formation"])
     formed = summary["formation"]["time_to_form"]
-    theirs = figures(tmp_path / "gcs.tlog", load_mission(PAPER))
+    log = read_flight(tmp_path / "gcs.tlog", load_mission(PAPER))
+    theirs = figures(log, load_mission(PAPER))
     # the tlog's figures once formed from the GCS's own time to form, over the same samples
     # (the first kept sample falls fast as the last follower comes in)
-    same = figures(tmp_path / "gcs.tlog", load_mission(PAPER), formed=formed)
+    same = figures(log, load_mission(PAPER), formed=formed)
     mine = {p["segment"]: p for p in summary["formation"]["phases"]}
     # RMS within 0.03 m; a peak is one sample, taken at the GCS's cycle instants and on
     # the tlog's 50 Hz grid: within 0.06 m (measured under this load: up to 0.031 m)

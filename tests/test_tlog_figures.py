@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flights.tlog_figures import GRID_RATE, Track, pace, track_figures
+from flights.tlog_figures import GRID_RATE, Tlog, Track, pace, track_figures
 from mission.loader import load_mission
 
 PAPER = Path(__file__).resolve().parent.parent / "mission" / "paper_table3.yaml"
@@ -73,7 +73,9 @@ def test_a_stack_that_fell_behind_is_flown_again_at_half_the_speedup(kept, again
     from stacks import MIN_PACE, Flight, _slower_if_behind
 
     assert 0.9 < MIN_PACE < 0.999
-    flight = Flight({}, {"pace": kept, "paces": {"leader": kept}}, 0, "", Path("."), PAPER)
+    flight = Flight(
+        {}, {"pace": kept, "paces": {"leader": kept}}, 0, "", Path("."), PAPER, Tlog({}, None, 0.0)
+    )
     flown: list[float] = []
 
     def fly_again(k: float) -> Flight:
