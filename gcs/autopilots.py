@@ -285,6 +285,12 @@ def param_set(target: int, name: str, value: float, flavour: str) -> Message:
     )
 
 
+def timesync(ts1: int) -> Message:
+    """A TIMESYNC request (tc1 0): the autopilot answers with its own time in tc1 and
+    ``ts1`` (ns) as sent, so the answer's arrival gives the round trip."""
+    return mavlink.MAVLink_timesync_message(0, ts1)
+
+
 def heartbeat() -> Message:
     """The GCS's own HEARTBEAT (type GCS)."""
     return mavlink.MAVLink_heartbeat_message(

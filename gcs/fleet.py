@@ -53,6 +53,9 @@ DRIFT_PERIOD = 5.0
 DRIFT_PERIODS = 4
 #: A sample is taken to be at most this much older than its arrival, s.
 MAX_LATE = 0.5
+#: The GCS's last TIMESYNC requests whose answers it takes (one a second: answers
+#: later than this many seconds are not matched, and leave the last round trip).
+TIMESYNCS_KEPT = 30
 
 FLAVOUR_OF_AUTOPILOT = {
     mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot",
@@ -121,6 +124,14 @@ class VehicleState:
     reboots: int = 0
     #: LOCAL_POSITION_NED samples ignored as duplicates or older than the newest.
     out_of_order: int = 0
+    #: The last TIMESYNC round trip (the GCS's request to the vehicle's answer to it,
+    #: GCS s; None until one is answered), and the longest so far. The telemetry is as
+    #: late as the way back, which the round trip bounds.
+    round_trip: float | None = None
+    round_trip_max: float = 0.0
+    #: The ts1 of the newest request answered (an older one's answer, overtaken, is old
+    #: news), ns.
+    answered: int = -1
 
     @property
     def sysid(self) -> int:
@@ -175,6 +186,14 @@ class Fleet:
         self.strangers: Counter[int] = Counter()
         #: Messages from other components of mission systems, by (sysid, compid).
         self.other_components: Counter[tuple[int, int]] = Counter()
+        #: The GCS's last TIMESYNC requests (their ts1, ns of GCS time).
+        self._timesyncs: deque[int] = deque(maxlen=TIMESYNCS_KEPT)
+
+    def timesync(self, now: float) -> int:
+        """A TIMESYNC request's ts1 for GCS time ``now`` (s), kept to match answers."""
+        ts1 = round(now * 1e9)
+        self._timesyncs.append(ts1)
+        return ts1
 
     @property
     def leader(self) -> VehicleState:
@@ -270,6 +289,16 @@ class Fleet:
             mavlink.MAV_LANDED_STATE_UNDEFINED,
         )
         s.drag.velocity(boot, vel, flying)
+        return True
+
+    def _timesync(self, s: VehicleState, msg: Message, now: float) -> bool:
+        """An answer to one of the GCS's TIMESYNC requests gives the round trip; the
+        vehicle's own requests (PX4 asks ten a second) and answers to another GCS on the
+        link are let be, and so is the answer to a request older than one answered."""
+        if msg.tc1 != 0 and msg.ts1 > s.answered and msg.ts1 in self._timesyncs:
+            s.answered = msg.ts1
+            s.round_trip = now - msg.ts1 * 1e-9
+            s.round_trip_max = max(s.round_trip_max, s.round_trip)
         return True
 
     def _attitude(self, s: VehicleState, msg: Message, now: float) -> bool:
@@ -382,4 +411,5 @@ _HANDLERS = {
     "COMMAND_ACK": Fleet._ack,
     "STATUSTEXT": Fleet._text,
     "PARAM_VALUE": Fleet._param,
+    "TIMESYNC": Fleet._timesync,
 }

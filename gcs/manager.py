@@ -39,13 +39,15 @@ Preparation of one vehicle:
 Formation: each new leader LOCAL_POSITION_NED runs the law (gcs/formation.py)
 and sends every follower its setpoint; the supervisor drives a scripted
 leader at ``gcs.rate``. Failsafes: a leader out of hand — stale (no update
-for ``gcs.stale_timeout``), disarmed, or (one the GCS flies) out of its
-guided mode — makes followers hold (zero velocity) until it is back, when the
-law restarts; the law restarts too when the leader's time goes back (a
-reboot); a cycle that fails holds the followers; a setpoint is re-sent
-between slow leader samples for at most ``gcs.stale_timeout``, never later; a
-stale follower is reported and its integrator reset when it rejoins;
-``shutdown`` sends zero velocity and each autopilot's hold mode.
+for ``gcs.stale_timeout``), late (its answer to the TIMESYNC the GCS sends
+every second back after more than ``gcs.max_round_trip``: its telemetry is as
+late), disarmed, or (one the GCS flies) out of its guided mode — makes
+followers hold (zero velocity) until it is back, when the law restarts; the
+law restarts too when the leader's time goes back (a reboot); a cycle that
+fails holds the followers; a setpoint is re-sent between slow leader samples
+for at most ``gcs.stale_timeout``, never later; a stale or late follower is
+held, reported, and its integrator reset when it rejoins; ``shutdown`` sends
+zero velocity and each autopilot's hold mode.
 
 Operator controls (``operate``; the web view and the console): ``hold`` pauses
 the formation the failsafes' way (zero velocity to every vehicle the GCS flies;
@@ -333,6 +335,7 @@ class _Task:
     ground_z: float | None = None  # local z when it armed, m
     target: np.ndarray | None = None  # PX4: local position setpoint while climbing/ready
     stale: bool = False
+    late: bool = False  # its last TIMESYNC round trip over gcs.max_round_trip
     origin_next: float = 0.0  # next GPS_GLOBAL_ORIGIN / HOME_POSITION request
     param_tries: int = 0  # PARAM_SETs of the setpoint-loss action sent so far
     reboots: int = 0  # the vehicle's reboots (fleet.py) this task knows of
@@ -396,6 +399,8 @@ class Manager:
         #: Vehicles lost during the formation, by name; when each one's trouble began.
         self.lost: set[str] = set()
         self._trouble_since: dict[int, float] = {}
+        #: Vehicles held at some time because their TIMESYNC came back late, by name.
+        self.late: set[str] = set()
         #: Vehicles found flying at bring-up and attached without a takeoff.
         self.attached: set[str] = set()
         #: Followers being brought up again after a reboot in flight (sysids), and those
@@ -530,15 +535,35 @@ class Manager:
             return self._hold_followers(now)
 
     def _out_of_hand(self, s: VehicleState, now: float) -> str | None:
-        """Why a vehicle is out of the GCS's hands — "stale", "disarmed" or "out of its
-        guided mode" (this last only for those the GCS flies) — or None."""
+        """Why a vehicle is out of the GCS's hands — "stale", "late", "disarmed" or "out
+        of its guided mode" (this last only for those the GCS flies) — or None."""
         if not s.fresh(now, self.gcs.stale_timeout):
             return "stale"
+        if self._late(s):
+            return "late"
         if not s.armed:
             return "disarmed"
         if not (self.external_leader and s.vehicle.is_leader) and not self._in_guided(s):
             return "out of its guided mode"
         return None
+
+    def _late(self, s: VehicleState) -> bool:
+        """Whether its last TIMESYNC answer came back after ``gcs.max_round_trip``: its
+        telemetry is then taken to be that late too (a radio's or a loaded machine's
+        queue), too late to steer anyone by. Each change is logged, and a vehicle once
+        late is named in the summary."""
+        late = s.round_trip is not None and s.round_trip > self.gcs.max_round_trip
+        task = self.tasks[s.sysid]
+        if late != task.late:
+            task.late = late
+            if late:
+                self.late.add(s.name)
+                log.warning("%s (%d) is late: TIMESYNC round trip %.2f s", s.name, s.sysid,
+                            s.round_trip)  # fmt: skip
+            else:
+                log.info("%s (%d) is on time again (round trip %.2f s)", s.name, s.sysid,
+                         s.round_trip)  # fmt: skip
+        return late
 
     def _leader_in_hand(self, now: float) -> bool:
         """Whether the leader's state can steer the followers: fresh, armed, and (when this
@@ -583,7 +608,8 @@ class Manager:
         vel = np.zeros((m, 3))
         age = np.zeros(m)
         fresh = np.zeros(m, dtype=bool)
-        guided = self._dialect_flags().guided
+        flags = self._dialect_flags()
+        guided = flags.guided
         for i, (f, sysid) in enumerate(zip(followers, self._follower_ids, strict=True)):
             task = self.tasks[sysid]
             ok = f.fresh(now, self.gcs.stale_timeout)
@@ -591,7 +617,8 @@ class Manager:
                 task.stale = not ok
                 log.info("%s (%d) %s", f.name, sysid, "is stale" if task.stale else "rejoined")
             fresh[i] = (
-                ok and task.step == Step.READY and f.armed and f.custom_mode == guided[i]
+                ok and not self._late(f) and task.step == Step.READY and f.armed
+                and f.custom_mode == guided[i]
                 and sysid not in self.held and sysid not in self.operator_landed
             )  # fmt: skip
         # every placed sample at once (common_pos, _age): a row per follower cost more
@@ -637,8 +664,9 @@ class Manager:
         # a saturated command carries no acceleration: no drag to hold either
         held = cmd.valid & ~cmd.saturated
         accel = cmd.acc.copy()
-        accel[held] = drag.feedforward(accel[held], cmd.vel[held], self._drags()[held])
-        out = self._setpoints(now, cmd, accel, local)
+        drags = np.where(flags.acceleration_feedforward, [f.drag.k for f in followers], 0.0)
+        accel[held] = drag.feedforward(accel[held], cmd.vel[held], drags[held])
+        out = self._setpoints(now, cmd, accel, local, flags.holds_path)
         errors = np.where(cmd.valid, np.linalg.norm(cmd.slot_pos - pos, axis=1), math.nan)
         self.last_errors = errors
         self._last_cycle = now
@@ -647,7 +675,12 @@ class Manager:
         return out
 
     def _setpoints(
-        self, now: float, cmd: formation.Command, accel: np.ndarray, local: np.ndarray
+        self,
+        now: float,
+        cmd: formation.Command,
+        accel: np.ndarray,
+        local: np.ndarray,
+        holds_path: np.ndarray,
     ) -> list[Outgoing]:
         """Every follower's setpoint for this cycle, packed at once (but for one being
         brought up again, whose own sequence talks to it, or one landing): ``cmd``'s
@@ -660,7 +693,8 @@ class Manager:
         target is where it is on average until the next one and asks nothing of the
         velocity. When setpoints stop, it then slows towards it as its leader slows
         towards its own last target. Only with telemetry of POSITION_TARGET_RATE or more.
-        ``now``: the cycle's time, s."""
+        ``now``: the cycle's time, s; ``holds_path``: each follower's
+        ``Dialect.holds_path``."""
         sending = [
             i for i, sysid in enumerate(self._follower_ids)
             if sysid not in self._rejoining and sysid not in self.operator_landed
@@ -675,7 +709,7 @@ class Manager:
         yaw = np.where(valid, cmd.yaw[rows], math.nan)
         pos = np.full((len(rows), 3), math.nan)
         if self.gcs.telemetry_rate >= POSITION_TARGET_RATE:
-            flown_from = valid & ~self._dialect_flags().holds_path[rows]
+            flown_from = valid & ~holds_path[rows]
             # half a cycle on: a cycle runs on each of the leader's samples
             lead = 0.5 / self.gcs.telemetry_rate
             pos[flown_from] = local[rows[flown_from]] + vel[flown_from] * lead
@@ -771,12 +805,9 @@ class Manager:
         return replace(cmd, vel=new_vel, acc=new_acc, saturated=cmd.saturated | out.changed)
 
     def _drag(self, s: VehicleState) -> float:
-        """The drag to feed forward to this vehicle's acceleration setpoints, 1/s."""
+        """The drag to feed forward to this vehicle's acceleration setpoints, 1/s (the
+        followers' is taken for all of them at once in the cycle, by the same rule)."""
         return s.drag.k if self._dialect(s).acceleration_feedforward else 0.0
-
-    def _drags(self) -> np.ndarray:
-        fed = self._dialect_flags().acceleration_feedforward
-        return np.array([f.drag.k if fed[i] else 0.0 for i, f in enumerate(self.followers)])
 
     def _plan(self, now: float) -> formation.LeaderPlan | None:
         """A scripted leader's commanded motion now (the profile's, with the correction
@@ -834,7 +865,9 @@ class Manager:
         if now >= self._next_heartbeat:
             self._next_heartbeat = now + 1.0
             if any(s.heartbeat_at is not None for s in self.fleet.vehicles.values()):
-                out.append((BROADCAST, ap.heartbeat()))  # one per link, not one per vehicle
+                # one per link, not one per vehicle; every vehicle answers the TIMESYNC
+                out.append((BROADCAST, ap.heartbeat()))
+                out.append((BROADCAST, ap.timesync(self.fleet.timesync(now))))
         setpoint_due = now >= self._next_setpoint
         if setpoint_due:
             self._next_setpoint = now + 1.0 / self.gcs.rate
@@ -1419,6 +1452,7 @@ class Manager:
             err = errors.get(s.sysid)
             err_txt = f"{err:5.2f} m" if err is not None and math.isfinite(err) else "   -   "
             fresh = "" if s.fresh(now, self.gcs.stale_timeout) else " stale"
+            fresh += " late" if self.tasks[s.sysid].late else ""
             lines.append(
                 f"  {s.name:<10} {s.sysid:>3} {s.flavour or '?':<9} {mode:<12} "
                 f"{'ARMED' if s.armed else 'disarmed':<8} {self.tasks[s.sysid].step.value:<9} "
@@ -1438,6 +1472,7 @@ class Manager:
         heard = [s for s in vehicles if s.heartbeat_at is not None]
         modes = [self._dialect(s).mode_name(s.custom_mode) for s in heard]
         stale = sum(not s.fresh(now, self.gcs.stale_timeout) for s in heard)
+        late = sum(self.tasks[s.sysid].late for s in heard)
         worst = sorted(
             ((e, sysid) for sysid, e in errors.items() if math.isfinite(e)), reverse=True
         )[:3]
@@ -1446,7 +1481,7 @@ class Manager:
             f"  steps: {tally([self.tasks[s.sysid].step.value for s in vehicles])}",
             f"  modes: {tally(modes) or '-'}",
             f"  heard {len(heard)}/{len(vehicles)}, armed {sum(s.armed for s in vehicles)}, "
-            f"stale {stale}, commands in flight {self.commands.in_flight}",
+            f"stale {stale}, late {late}, commands in flight {self.commands.in_flight}",
             "  worst: " + (", ".join(f"{names[k]} {e:.2f} m" for e, k in worst) or "-"),
         ]
 
@@ -1473,6 +1508,7 @@ class Manager:
             "lost": sorted(self.lost),
             "attached": sorted(self.attached),
             "rejoined": sorted(self.rejoined),
+            "late": sorted(self.late),
             "cycle_errors": self.cycle_errors,
             "tick_errors": self.tick_errors,
             "avoidance": {
@@ -1493,6 +1529,10 @@ class Manager:
                     "rejected": s.rejected,
                     "suspect_heartbeats": s.suspect_heartbeats,
                     "position_updates": s.position_updates,
+                    # s; None: it never answered the GCS's TIMESYNC
+                    "round_trip_max": (
+                        round(s.round_trip_max, 3) if s.round_trip is not None else None
+                    ),
                     "drag": round(s.drag.k, 3),
                 }
                 for s in self.fleet.vehicles.values()

@@ -223,6 +223,11 @@ class Gcs:
     #: script): the followers fly on its scripted motion for up to this long after its
     #: last sample, then hold, s (0: hold as soon as it is stale).
     leader_coast: float = 3.0
+    #: A vehicle whose answer to the GCS's TIMESYNC (asked every second) comes back later
+    #: than this is late, and with it its telemetry: the GCS holds it (a late leader:
+    #: every follower) until an answer is on time again, s. The default is a way back
+    #: of about ``stale_timeout``.
+    max_round_trip: float = 1.0
     #: Give up waiting for mission vehicles after this long, s (0: wait forever).
     connect_timeout: float = 120.0
     #: Give up bringing the vehicles up (streams, arm, climb) after this long, s (0: never):

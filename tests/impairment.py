@@ -5,7 +5,8 @@ GCS from an upstream socket of its own per vehicle address (so the GCS still
 sees one address per vehicle), and the GCS's answers back to that vehicle.
 Each way, each datagram may be lost, duplicated, delayed by ``delay`` s plus a
 uniform ``jitter`` (datagrams overtake each other: reordering), and the
-datagrams of one sysid can be dropped for a while (``drop``). Seeded, but
+datagrams of one sysid can be dropped for a while (``drop``) or held up
+(``hold_up``). ``impair`` may be changed in flight. Seeded, but
 thread timing on a live flight is not reproducible: assert figures, not
 bytes. It also keeps the leader's frames as they passed (for replays).
 """
@@ -61,6 +62,7 @@ class Relay(threading.Thread):
         self.stop = threading.Event()
         self.counts = {"up": 0, "down": 0, "lost": 0, "duplicated": 0, "dropped": 0}
         self._drops: list[tuple[int, float, float]] = []  # sysid, from, until (monotonic)
+        self._holdups: list[tuple[int, float, float, float]] = []  # sysid, s, from, until
         self._decoder = FrameDecoder()
         self._queue: list[tuple[float, int, socket.socket, bytes, tuple[str, int]]] = []
         self._n = 0
@@ -74,6 +76,12 @@ class Relay(threading.Thread):
         now = time.monotonic()
         self._drops.append((sysid, now, now + seconds))
 
+    def hold_up(self, sysid: int, delay: float, seconds: float) -> None:
+        """From now, for ``seconds`` (wall time), delay every datagram from ``sysid`` by
+        ``delay`` s more (a radio's queue: its telemetry and its answers come late)."""
+        now = time.monotonic()
+        self._holdups.append((sysid, delay, now, now + seconds))
+
     def _senders(self, data: bytes) -> set[int]:
         """The sysids a vehicle's datagram speaks for (the leader's frames are kept)."""
         senders = set()
@@ -83,7 +91,9 @@ class Relay(threading.Thread):
                 self.leader_frames.append(frame)
         return senders
 
-    def _send(self, way: str, sock: socket.socket, data: bytes, to: tuple[str, int]) -> None:
+    def _send(
+        self, way: str, sock: socket.socket, data: bytes, to: tuple[str, int], extra: float = 0.0
+    ) -> None:
         imp = self.impair[way]
         self.counts[way] += 1
         if self.rng.random() < imp.loss:
@@ -92,7 +102,7 @@ class Relay(threading.Thread):
         copies = 2 if self.rng.random() < imp.duplicate else 1
         self.counts["duplicated"] += copies - 1
         for _ in range(copies):
-            due = time.monotonic() + imp.delay + self.rng.random() * imp.jitter
+            due = time.monotonic() + imp.delay + extra + self.rng.random() * imp.jitter
             self._n += 1
             heapq.heappush(self._queue, (due, self._n, sock, data, to))
 
@@ -117,7 +127,8 @@ class Relay(threading.Thread):
                     if any(a <= now < b and i in senders for i, a, b in self._drops):
                         self.counts["dropped"] += 1
                         continue
-                    self._send("up", up, data, self.gcs)
+                    extra = sum(d for i, d, a, b in self._holdups if a <= now < b and i in senders)
+                    self._send("up", up, data, self.gcs, extra)
                 else:
                     vehicle = next(a for a, u in self.up.items() if u is s)
                     self._send("down", self.down, data, vehicle)

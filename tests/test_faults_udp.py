@@ -11,6 +11,7 @@ restarted (test_manager, test_real_stacks), a follower's reboot (test_manager).
 from __future__ import annotations
 
 import json
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -106,4 +107,63 @@ def test_a_leader_cut_off_for_six_seconds_is_coasted_then_held_then_rejoined(tmp
     last = f["phases"][-1]
     assert last["start"] >= 8.0 + 6.0 + 3.0, last  # well after it came back
     assert last["rms_all"] <= 0.1, last
+    assert f["min_separation"]["distance"] >= 0.5, f["min_separation"]
+
+
+def later(seconds: float, action) -> None:
+    """``action()`` in ``seconds`` (wall time), from a thread of its own."""
+    timer = threading.Timer(seconds, action)
+    timer.daemon = True
+    timer.start()
+
+
+def test_a_fleet_whose_telemetry_comes_seconds_late_is_held_not_flown_on_it(tmp_path):
+    """Every datagram held up 1 flight s each way from 8 s to 16 s into the formation (a
+    radio's or a loaded machine's queue): the TIMESYNC round trip, 2 s against
+    ``gcs.max_round_trip`` 1 s, shows every vehicle late, and the followers hold rather
+    than fly on a picture a second old. Once the answers are on time again the law
+    restarts and the formation is flown again, within 0.1 m RMS by the last leg; nobody
+    comes within 0.5 m."""
+    late = Impairment(delay=1.0 / SPEEDUP)
+
+    def queue(relay, t0):
+        later(8.0 / SPEEDUP, lambda: relay.impair.update(up=late, down=late))
+        later(16.0 / SPEEDUP, lambda: relay.impair.update(up=Impairment(), down=Impairment()))
+
+    summary, f, log, _ = fly_through({}, tmp_path, during=queue)
+    names = [v.name for v in load_mission(PAPER).vehicles]
+    assert summary["late"] == sorted(names), log[-3000:]
+    for name in names:
+        assert summary["vehicles"][name]["round_trip_max"] >= 1.5, summary["vehicles"][name]
+    assert "leader (1) is late: TIMESYNC round trip" in log
+    assert "leader is late: followers hold" in log
+    assert "leader (1) is on time again" in log
+    assert "leader is back: formation law restarts" in log
+    # out of the GCS's hands for more than 3 s, as stale ones: named lost, the flight fails
+    assert summary["phase"] == "done" and summary["lost"] == sorted(names), log[-3000:]
+    last = f["phases"][-1]
+    assert last["start"] >= 16.0, last
+    assert last["rms_all"] <= 0.1, last
+    assert f["min_separation"]["distance"] >= 0.5, f["min_separation"]
+
+
+def test_a_follower_whose_telemetry_comes_late_is_held_and_the_others_fly_on(tmp_path):
+    """Follower 1's datagrams held up 1.5 flight s from 8 s to 16 s into the formation:
+    it alone is late and held (the others keep their slots within 0.1 m RMS meanwhile),
+    and it is flown again once its answers are on time; nobody comes within 0.5 m."""
+
+    def queue(relay, t0):
+        later(8.0 / SPEEDUP, lambda: relay.hold_up(2, 1.5 / SPEEDUP, 8.0 / SPEEDUP))
+
+    summary, f, log, _ = fly_through({}, tmp_path, during=queue)
+    assert summary["late"] == ["follower1"], log[-3000:]
+    assert "follower1 (2) is late: TIMESYNC round trip" in log
+    assert "follower1 (2) is on time again" in log
+    assert "leader is late" not in log
+    # out of the GCS's hands for more than 3 s, as a stale one: named lost, the flight fails
+    assert summary["phase"] == "done" and summary["lost"] == ["follower1"], log[-3000:]
+    mission = replace(load_mission(PAPER), duration=DURATION)
+    without = replace(mission, vehicles=tuple(v for v in mission.vehicles if v.sysid != 2))
+    for p in phases(figures(tmp_path / "gcs.tlog", without), after=12.0):
+        assert p["rms_all"] <= 0.1, p  # the others, while and after it is held
     assert f["min_separation"]["distance"] >= 0.5, f["min_separation"]

@@ -509,6 +509,34 @@ def test_a_vehicle_clock_running_slow_is_measured_and_its_samples_stay_fresh() -
     assert state.fresh(now, 0.5)
 
 
+def timesync(tc1: int, ts1: int, sysid: int = 2) -> Message:
+    return wire(mavlink.MAVLink_timesync_message(tc1, ts1), sysid)
+
+
+def test_an_answer_to_the_gcss_timesync_gives_the_round_trip() -> None:
+    """An answer (tc1 set) to one of the GCS's requests gives the round trip in GCS
+    seconds; the vehicle's own requests (tc1 0; PX4 asks ten a second), answers to
+    requests this GCS never sent (another GCS on the link) and an answer overtaken by a
+    newer request's leave it. None of these is rejected."""
+    fleet = Fleet(make_mission())
+    s = fleet.vehicles[2]
+    first, second = fleet.timesync(10.0), fleet.timesync(11.0)
+    fleet.handle(timesync(0, first), now=11.1)
+    fleet.handle(timesync(123, 987_654_321), now=11.1)
+    assert s.round_trip is None
+    fleet.handle(timesync(5_000, second), now=11.25)
+    assert s.round_trip == pytest.approx(0.25)
+    fleet.handle(timesync(6_000, first), now=12.5)  # the older request's, come late
+    assert s.round_trip == pytest.approx(0.25)
+    third = fleet.timesync(12.0)
+    fleet.handle(timesync(7_000, third), now=14.0)
+    assert s.round_trip == pytest.approx(2.0) and s.round_trip_max == pytest.approx(2.0)
+    fleet.handle(timesync(8_000, fleet.timesync(13.0)), now=13.01)
+    assert s.round_trip == pytest.approx(0.01) and s.round_trip_max == pytest.approx(2.0)
+    assert fleet.vehicles[3].round_trip is None  # each vehicle its own
+    assert s.rejected == 0
+
+
 def test_reordered_and_duplicate_positions_are_ignored() -> None:
     fleet = Fleet(make_mission())
     state = fleet.vehicles[2]
