@@ -45,8 +45,9 @@ SPACING = 2.0  # m
 TICK = os.sysconf("SC_CLK_TCK")
 
 
-def block_mission(n: int, minutes: float | None = None) -> dict:
-    """The leader and ``n - 1`` followers in rows of WIDTH behind it, as a mission dict."""
+def block_mission(n: int, minutes: float | None = None, rate: float | None = None) -> dict:
+    """The leader and ``n - 1`` followers in rows of WIDTH behind it, as a mission dict;
+    ``rate``: the GCS's setpoint and telemetry rates, Hz (None: the mission defaults)."""
     vehicles = [{"name": "leader", "sysid": 1, "role": "leader", "start": [0.0, 0.0, -5.0]}]
     for i in range(n - 1):
         row, col = divmod(i, WIDTH)
@@ -74,6 +75,7 @@ def block_mission(n: int, minutes: float | None = None) -> dict:
         "vehicles": vehicles,
         "formation": {"min_spacing": 1.0, "reassign": False},
         "leader": {"mode": "scripted", "heading": 0.0, "segments": segments},
+        **({"gcs": {"rate": rate, "telemetry_rate": rate}} if rate is not None else {}),
     }
 
 
@@ -111,12 +113,17 @@ class Sampled:
 
 
 def fly(
-    n: int, minutes: float | None, workdir: Path, speedup: float = 1.0, tlog: bool = False
+    n: int,
+    minutes: float | None,
+    workdir: Path,
+    speedup: float = 1.0,
+    tlog: bool = False,
+    rate: float | None = None,
 ) -> dict:
     """One live flight of a block of ``n``; returns its figures. With ``tlog`` the GCS
     records ``gcs_N.tlog`` in ``workdir`` (it then also writes every packet)."""
     mission = workdir / f"block_{n}.yaml"
-    mission.write_text(yaml.safe_dump(block_mission(n, minutes), sort_keys=False))
+    mission.write_text(yaml.safe_dump(block_mission(n, minutes, rate), sort_keys=False))
     summary_path = workdir / f"summary_{n}.json"
     gcs_log = open(workdir / f"gcs_{n}.log", "w")  # noqa: SIM115 (the child's)
     gcs = subprocess.Popen(
@@ -209,12 +216,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--speedup", type=float, default=1.0,
                    help="both processes' clock (below 1: a machine too slow for the fleet at 1x; "
                    "CPU is then given per flight second)")  # fmt: skip
+    p.add_argument(
+        "--rate",
+        type=float,
+        help="the GCS's setpoint and telemetry rates, Hz (default: the mission's, 20)",
+    )
     args = p.parse_args(argv)
     counts = [int(c) for c in args.counts.split(",")]
     workdir = Path(args.keep or tempfile.mkdtemp(prefix="formation-scale-"))
     workdir.mkdir(parents=True, exist_ok=True)
-    print(f"live at {args.speedup:g}x, GCS and simulator as two processes over loopback UDP; "
-          f"{os.cpu_count()} cores; logs in {workdir}")  # fmt: skip
+    rates = f"{args.rate:g} Hz" if args.rate is not None else "20 Hz"
+    print(
+        f"live at {args.speedup:g}x, setpoints and telemetry at {rates}, GCS and simulator "
+        f"as two processes over loopback UDP; {os.cpu_count()} cores; logs in {workdir}"
+    )
     print(
         f"{'N':>4} {'bring-up':>9} {'to form':>8} {'flown':>6} {'lost':>4} {'peak m':>6} "
         f"{'closest m':>9} "
@@ -223,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     base = None
     for n in counts:
-        r = fly(n, args.minutes, workdir, args.speedup, args.tlog)
+        r = fly(n, args.minutes, workdir, args.speedup, args.tlog, args.rate)
         per_vehicle = r["gcs_cores"] / n
         base = base if base is not None else per_vehicle
         c = r["cycle"]

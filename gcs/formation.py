@@ -50,7 +50,11 @@ slot (forward, right) of follower i (DESIGN.md, "The formation law"):
    e + (v_slot − v_i) τ, a damping of the follower's velocity relative to its
    slot, which a vehicle whose velocity lags its command (ArduCopter's 0.9 s
    rise) needs not to overshoot its slot as it arrives; ``error`` is always
-   against the slot now.
+   against the slot now;
+8. a follower whose telemetry only just stopped (``Followers.coasting``) is given
+   its slot's motion alone, dp_i*/dt (and its acceleration), no correction and no
+   integration, rather than zero: one stopping in a moving formation would put
+   itself in the way of those behind it.
 
 ψ̇_L is the filtered rate of change of the measured course, ψ̈ the filtered
 rate of change of ψ̇, a_L the filtered derivative of the leader's velocity
@@ -120,13 +124,18 @@ class Followers:
     """The followers' states, common frame NED: ``pos`` and ``vel`` (M, 3), ``slots`` (M, 3).
 
     ``fresh`` (M,) says which followers have current telemetry; the others
-    get no command and their integrators reset when they come back.
+    get no command and their integrators reset when they come back, but for those
+    ``coasting`` (M,; default none): their telemetry only just stopped, and they are
+    given their slot's own motion (the leader's velocity and turn fed forward, no
+    correction), so that a follower stopping in a moving formation does not put
+    itself in the way of the others.
     """
 
     pos: np.ndarray
     vel: np.ndarray
     slots: np.ndarray
     fresh: np.ndarray
+    coasting: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -341,6 +350,8 @@ def step(
         )
     fresh = np.asarray(followers.fresh, dtype=bool).reshape(m)
     fresh = fresh & np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1)
+    coast = np.zeros(m, dtype=bool) if followers.coasting is None else followers.coasting
+    coast = np.asarray(coast, dtype=bool).reshape(m) & ~fresh
     dt = leader.t - st.t if st.started else 0.0
     if dt < 0:
         raise FormationInputError(f"leader time went backwards: {st.t} -> {leader.t}")
@@ -453,6 +464,19 @@ def step(
         acc_cmd[over] = 0.0
     vel_cmd[~fresh] = 0.0
     acc_cmd[~fresh] = 0.0
+    if coast.any():
+        # the slot's own motion, no correction: v_L + ψ̇ R J s_i, no faster than max_speed
+        drift = ff[coast]
+        speed = np.hypot(drift[:, 0], drift[:, 1])
+        fast = speed > p.max_speed
+        drift[fast] *= (p.max_speed / speed[fast])[:, None]
+        vel_cmd[coast, :2] = drift
+        vel_cmd[coast, 2] = lv[2]
+        if p.accel_feedforward:
+            acc_cmd[coast, :2] = (
+                f_acc[:2] + f_racc * (s[coast] @ (r @ J).T) - f_rate * f_rate * (s[coast] @ r.T)
+            )
+            acc_cmd[np.flatnonzero(coast)[fast]] = 0.0
     yaw = np.full(m, psi if p.yaw == "course" else math.nan)
     last_cmd = np.where(fresh[:, None], cmd, last_cmd)
     if integrating:
@@ -464,7 +488,7 @@ def step(
         yaw=yaw,
         slot_pos=slot_pos,
         error=error_now,
-        valid=fresh,
+        valid=fresh | coast,
         saturated=over & fresh,
         course=psi,
         course_rate=rate,

@@ -394,6 +394,11 @@ class Manager:
         self._leader_start: np.ndarray | None = None  # its local position at formation start
         self._follower_out: dict[int, Message | Packed] = {}
         self._moving_targets: _MovingTargets | None = None  # the last cycle's, to move on
+        #: Stale followers dead-reckoned on what they were sent (_reckon): which ones,
+        #: where they are taken to be and their velocity, common frame NED, m and m/s.
+        self._reckoning = np.zeros(len(self.followers), dtype=bool)
+        self._reckoned_pos = np.zeros((len(self.followers), 3))
+        self._reckoned_vel = np.zeros((len(self.followers), 3))
         self._flags: _DialectFlags | None = None  # the followers' dialects (_dialect_flags)
         self._params_out: list[Outgoing] = []  # PARAM_SETs of this tick
         #: Vehicles lost during the formation, by name; when each one's trouble began.
@@ -608,6 +613,8 @@ class Manager:
         vel = np.zeros((m, 3))
         age = np.zeros(m)
         fresh = np.zeros(m, dtype=bool)
+        coasting = np.zeros(m, dtype=bool)  # stale for at most gcs.follower_coast
+        stale = np.zeros(m, dtype=bool)
         flags = self._dialect_flags()
         guided = flags.guided
         for i, (f, sysid) in enumerate(zip(followers, self._follower_ids, strict=True)):
@@ -616,10 +623,16 @@ class Manager:
             if ok != (not task.stale):
                 task.stale = not ok
                 log.info("%s (%d) %s", f.name, sysid, "is stale" if task.stale else "rejoined")
-            fresh[i] = (
-                ok and not self._late(f) and task.step == Step.READY and f.armed
+            in_hand = (
+                not self._late(f) and task.step == Step.READY and f.armed
                 and f.custom_mode == guided[i]
                 and sysid not in self.held and sysid not in self.operator_landed
+            )  # fmt: skip
+            fresh[i] = ok and in_hand
+            stale[i] = not ok
+            coasting[i] = (
+                not ok and in_hand and f.sample_at is not None and f.origin_offset is not None
+                and now - f.sample_at <= self.gcs.stale_timeout + self.gcs.follower_coast
             )  # fmt: skip
         # every placed sample at once (common_pos, _age): a row per follower cost more
         placed = [
@@ -638,6 +651,7 @@ class Manager:
             age[placed] = np.nan_to_num(np.clip(now - taken, 0.0, MAX_EXTRAPOLATION))
         pos += vel * age[:, None]
         local += vel * age[:, None]
+        seen = self._reckon(now, stale, pos, vel)  # pos: the stale ones' rows too
         if coast is None:
             coast = formation.Leader(
                 leader.boot_time,
@@ -652,10 +666,10 @@ class Manager:
             self.params,
             before,
             coast,
-            formation.Followers(pos, vel, slots, fresh),
+            formation.Followers(pos, vel, slots, fresh, coasting),
             self._plan(now),
         )
-        safe = self._keep_apart(cmd, pos, vel, coast)
+        safe = self._keep_apart(cmd, pos, seen, coast)
         if safe is not cmd:
             changed = np.any(safe.vel[:, :2] != cmd.vel[:, :2], axis=1)
             self.law_state = formation.overridden(self.law_state, before, changed, vel)
@@ -667,7 +681,7 @@ class Manager:
         drags = np.where(flags.acceleration_feedforward, [f.drag.k for f in followers], 0.0)
         accel[held] = drag.feedforward(accel[held], cmd.vel[held], drags[held])
         out = self._setpoints(now, cmd, accel, local, flags.holds_path)
-        errors = np.where(cmd.valid, np.linalg.norm(cmd.slot_pos - pos, axis=1), math.nan)
+        errors = np.where(fresh, np.linalg.norm(cmd.slot_pos - pos, axis=1), math.nan)
         self.last_errors = errors
         self._last_cycle = now
         vel[np.isnan(pos[:, 0])] = math.nan
@@ -719,6 +733,35 @@ class Manager:
         out = list(zip(targets.tolist(), msgs, strict=True))
         self._follower_out.update(out)
         return out
+
+    def _reckon(
+        self, now: float, stale: np.ndarray, pos: np.ndarray, vel: np.ndarray
+    ) -> np.ndarray:
+        """Where each stale follower is taken to be, and how fast it flies: from its last
+        sample (brought to the cycle instant as the fresh ones are), on the velocities
+        the GCS has sent it since, which it takes up through a first-order lag of
+        ``formation.response_time`` (a held one slows down along its way, one flying its
+        slot's motion turns with it). ``pos`` (M, 3) is written for those rows; returns
+        the velocities (M, 3) the others are kept clear of them with (the reported ones
+        for the rest), common frame NED, m and m/s."""
+        dt = min(max(now - self._last_cycle, 0.0), 1.0)
+        seen = vel.copy()
+        started = stale & ~self._reckoning & np.all(np.isfinite(pos), axis=1)
+        self._reckoned_pos[started] = pos[started]
+        self._reckoned_vel[started] = np.nan_to_num(vel[started])
+        going = stale & self._reckoning
+        if going.any():
+            last = self.last_command
+            sent = np.zeros((len(stale), 3))
+            if last is not None:
+                sent[last.valid] = last.vel[last.valid]
+            take = 1.0 - math.exp(-dt / max(self.params.response_time, 1e-3))
+            self._reckoned_vel[going] += (sent[going] - self._reckoned_vel[going]) * take
+            self._reckoned_pos[going] += self._reckoned_vel[going] * dt
+        self._reckoning = (self._reckoning & stale) | started
+        pos[self._reckoning] = self._reckoned_pos[self._reckoning]
+        seen[self._reckoning] = self._reckoned_vel[self._reckoning]
+        return seen
 
     def _keep_alive(self, now: float) -> list[Outgoing]:
         """Every follower's last setpoint again (leader telemetry slower than the setpoint
@@ -791,6 +834,7 @@ class Manager:
         out = safety.filter_commands(
             everyone, velocities, np.arange(1, len(pos) + 1), cmd.vel[:, :2], cmd.valid,
             self._limits, np.where(np.isfinite(way), way, math.inf), planned,
+            np.asarray(leader.vel, dtype=float)[:2],
         )  # fmt: skip
         if not out.changed.any():
             return cmd

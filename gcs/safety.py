@@ -22,8 +22,11 @@ come within 0.30 m on the simulator).
 A pair counts when it is inside d_s, or would be within ``horizon`` s flying on as it
 flies now, or as it is about to (a follower its command, a scripted leader its plan,
 anyone else as reported); a follower flies on only as far as its slot, where it will
-stop. A formation in its slots, turning as one or not, has no such pair and flies
-untouched, and so do the paper's followers as they form (they pass 1 m apart).
+stop — in the formation's own frame, moving at the leader's velocity: courses are
+judged relative to it, so a follower in a moving slot flies on past a vehicle stopped
+in its way, and two followers in their slots stay put. A formation in its slots,
+turning as one or not, has no such pair and flies untouched, and so do the paper's
+followers as they form (they pass 1 m apart).
 
 A filtered command that lost more than half its speed along the way asked for is
 offered half the loss again to its right (and filtered once more): two followers
@@ -101,13 +104,16 @@ def filter_commands(
     limits: Limits,
     way: np.ndarray | None = None,
     planned: np.ndarray | None = None,
+    frame: np.ndarray | None = None,
 ) -> Filtered:
     """Filter the commands ``cmd`` (M, 2) of the followers at ``rows`` (M,) of ``pos`` and
     ``vel`` (N, 3) (every vehicle, common frame NED; NaN rows are unknown). Only
     ``active`` (M,) followers are filtered (and count as commanded); the others keep
     their command. ``way`` (M,): how far each follower is from its slot, where it will
     stop, m (default: it flies on). ``planned`` (N, 2): what the others not filtered
-    here are about to fly, where known (a scripted leader's plan; NaN: as reported)."""
+    here are about to fly, where known (a scripted leader's plan; NaN: as reported).
+    ``frame`` (2,): the velocity of the frame the slots are still in (the leader's),
+    m/s, which courses are judged relative to (default: at rest)."""
     cmd = np.asarray(cmd, dtype=float)
     out = cmd.copy()
     m = len(rows)
@@ -124,8 +130,10 @@ def filter_commands(
     ahead = np.full(len(pos), math.inf)  # how far each flies on before it stops
     if way is not None:
         ahead[rows[active]] = np.asarray(way, dtype=float)[active]
-    now_for = _time_to_go(ahead, vel[:, :2])
-    then_for = _time_to_go(ahead, intent)
+    moving = np.zeros(2) if frame is None else np.nan_to_num(np.asarray(frame, dtype=float))
+    now_rel, then_rel = vel[:, :2] - moving, intent - moving
+    now_for = _time_to_go(ahead, now_rel)
+    then_for = _time_to_go(ahead, then_rel)
     d_s = limits.separation
     h = limits.horizon
     ks, js, dist, rel = _neighbours(pos, rows, active & known[rows], known, limits)
@@ -142,8 +150,8 @@ def filter_commands(
     ui, uj, urel = i[one], js[one], rel[one]
     judged = dist[one] <= d_s
     for mine, my_time, theirs, their_time in (
-        (vel[ui, :2], now_for[ui], vel[uj, :2], now_for[uj]),
-        (intent[ui], then_for[ui], intent[uj], then_for[uj]),
+        (now_rel[ui], now_for[ui], now_rel[uj], now_for[uj]),
+        (then_rel[ui], then_for[ui], then_rel[uj], then_for[uj]),
     ):
         maybe = ~judged
         if len(one) > MANY:

@@ -4,16 +4,19 @@ included, at least formation.min_separation (0.7 m) apart through course reversa
 figure-eights and followers that must cross each other to reach their slots. The same
 missions fly on real ArduCopter SITL in tests/test_real_stacks.py."""
 
+import math
+import random
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from flights.run import fly_offline
 from flights.tlog_figures import _assigned, figures
-from mission.loader import load_mission
-from mission.model import Segment
+from mission.loader import load_mission, parse_mission
+from mission.model import Mission, Segment
 
 ROOT = Path(__file__).resolve().parent.parent
 REVERSAL = load_mission(ROOT / "mission" / "seven_vee_reversal.yaml")
@@ -126,3 +129,59 @@ def test_the_tlogs_figures_match_followers_to_slots_and_agree_once_formed(tmp_pa
     np.testing.assert_array_equal(matched[0, 0], slots[0, 2])
     np.testing.assert_array_equal(matched[0, 2], slots[0, 0])
     assert np.isnan(matched[0, 1]).all()
+
+
+def block(n: int) -> Mission:
+    """A leader and ``n - 1`` followers in rows of 16 behind it, 2 m apart (bench/scale.py's
+    layout), the leader up to 2 m/s, on 10 s and through 12 s of a gentle turn."""
+    vehicles = [{"name": "leader", "sysid": 1, "role": "leader", "start": [0.0, 0.0, -5.0]}]
+    width = min(n - 1, 16)
+    for i in range(n - 1):
+        row, col = divmod(i, 16)
+        slot = [-2.0 * (row + 1), 2.0 * (col - (width - 1) / 2), 0.0]
+        vehicles.append({"name": f"f{i + 2}", "sysid": i + 2, "role": "follower", "slot": slot,
+                         "start": [slot[0], slot[1], -5.0]})  # fmt: skip
+    segments = [
+        {"type": "accelerate", "duration": 4.0, "forward": 0.5},
+        {"type": "constant", "duration": 10.0},
+        {"type": "turn", "duration": 12.0, "rate": 2.0, "ramp": 2.0},
+        {"type": "hold", "duration": 2.0},
+    ]
+    return parse_mission({
+        "name": f"block_{n}", "end_action": "hold", "vehicles": vehicles,
+        "formation": {"min_spacing": 1.0, "reassign": False},
+        "leader": {"mode": "scripted", "heading": 0.0, "segments": segments},
+    })  # fmt: skip
+
+
+def test_followers_falling_silent_in_a_dense_moving_block_are_not_run_into():
+    """33 vehicles 2 m apart flying at 2 m/s; from 2 s into the formation, every 0.5 s
+    another follower's telemetry is lost for 0.8 s (a simulator or a radio falling
+    behind: seen at 254 vehicles live). Each flies on with its slot's motion while
+    briefly stale (``gcs.follower_coast``) and is reckoned on what it is sent, so
+    nobody is run into: every two vehicles stay 1.2 m apart, by the simulator's own
+    positions. Held at once instead, a follower stopping in the block was run into by
+    the one behind it (0.35 m)."""
+    mission = block(33)
+    rng = random.Random(1)
+    silent: dict[int, float] = {}  # sysid: until (simulation time)
+    seen = {"next": 0.0, "closest": math.inf}
+
+    def keep(t, sysid, frame):
+        return t >= silent.get(sysid, -math.inf)
+
+    def on_frame(sim, station):
+        start = station.manager.formation_start
+        if start is None or sim.t < start + 0.5:
+            return
+        if sim.t >= start + 2.0 and sim.t >= seen["next"]:
+            seen["next"] = sim.t + 0.5
+            silent[rng.randrange(2, mission_size + 1)] = sim.t + 0.8
+        d, _ = cKDTree(sim.vehicles.pos[:, :2]).query(sim.vehicles.pos[:, :2], k=2)
+        seen["closest"] = min(seen["closest"], float(d[:, 1].min()))
+
+    mission_size = len(mission.vehicles)
+    result = fly_offline(mission, on_frame=on_frame, keep=keep)
+    assert result.summary["phase"] == "done" and result.summary["lost"] == []
+    assert len(silent) >= 20  # followers that fell silent
+    assert seen["closest"] >= 1.2, seen

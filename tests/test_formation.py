@@ -338,6 +338,43 @@ def test_integrator_resets_when_a_follower_rejoins():
     assert abs(state.integral[0, 0]) > 0.1
 
 
+def test_a_coasting_follower_flies_its_slots_motion_without_correction():
+    """A follower whose telemetry only just stopped (``coasting``) is given its slot's
+    motion, v_L + ψ̇ R J s_i, whatever its last position said (in a turn an outer slot
+    goes faster than the leader); nothing is integrated for it, and it rejoins with its
+    integrator reset."""
+    speed, radius = 2.0, 10.0
+    _, state, omega = run_steady_turn(speed, radius, seconds=5.0)
+    t = 5.0 + 0.05
+    psi = omega * t
+    lp = np.array([radius * math.sin(psi), radius * (1 - math.cos(psi)), -3.0])
+    lv = np.array([speed * math.cos(psi), speed * math.sin(psi), 0.0])
+    pos = on_slots(lp, psi)
+    pos[1] += [3.0, -2.0, 0.0]  # where it last said it was: no correction towards the slot
+    fresh = np.array([True, False, True, True])
+    coasting = np.array([False, True, False, False])
+    before = state.integral.copy()
+    cmd, after = law.step(
+        FREE,
+        state,
+        Leader(t, lp, lv, psi),
+        Followers(pos, np.zeros((4, 3)), SLOTS, fresh, coasting),
+    )
+    r = law.rotation(cmd.course)
+    slot_motion = lv[:2] + cmd.course_rate * (SLOTS[1, :2] @ (r @ law.J).T)
+    assert cmd.valid[1] and not cmd.saturated[1]
+    np.testing.assert_allclose(cmd.vel[1, :2], slot_motion, atol=1e-9)
+    assert cmd.vel[1, 2] == pytest.approx(lv[2])
+    assert np.hypot(*cmd.vel[1, :2]) > speed  # the outer slot of a right turn (left)
+    np.testing.assert_array_equal(after.integral[1], before[1])
+    assert not after.active[1]  # rejoins as a follower coming back: integrator reset
+    # not coasting: no command at all
+    cmd, _ = law.step(
+        FREE, state, Leader(t, lp, lv, psi), Followers(pos, np.zeros((4, 3)), SLOTS, fresh)
+    )
+    assert not cmd.valid[1] and np.all(cmd.vel[1] == 0.0)
+
+
 def fly_lagging_followers(p, shortfall, start_offset=(0.0, 0.0), seconds=30.0, lag=0.5):
     """Followers that fly their command through a first-order lag of ``lag`` s, short by
     ``shortfall`` (NED m/s; a wind their own velocity loop cannot hold off without an

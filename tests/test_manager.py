@@ -425,6 +425,9 @@ def test_a_supervision_fault_ends_the_flight_in_a_hold_and_fails_it(flavour, mon
 
 
 def test_follower_drop_out_is_reported_held_and_rejoins(caplog):
+    """A follower's telemetry lost for 3 s: stale after gcs.stale_timeout (0.5 s), it flies
+    on with its slot's motion (the leader's 1.5 m/s) for gcs.follower_coast (1 s), then
+    is told zero velocity while the others fly on; commanded again when it is back."""
     rec = Recorder()
     gap = (8.0, 11.0)
 
@@ -436,7 +439,9 @@ def test_follower_drop_out_is_reported_held_and_rejoins(caplog):
         result = fly_offline(short(seconds=25.0), on_frame=rec, keep=keep)
     assert "follower1 (2) is stale" in caplog.text and "follower1 (2) rejoined" in caplog.text
     assert result.summary["lost"] == []  # 2.5 s stale: under LOST_AFTER
-    for row in rec.between(gap[0] + 0.6, gap[1]):
+    for row in rec.between(gap[0] + 0.6, gap[0] + 1.4):
+        np.testing.assert_allclose(row["setpoint_vel"][1], [1.5, 0.0, 0.0], atol=0.05)
+    for row in rec.between(gap[0] + 1.6, gap[1]):
         assert np.allclose(row["setpoint_vel"][1], 0.0)  # held while unseen
         assert not np.allclose(row["setpoint_vel"][2], 0.0)  # the others fly on
     assert not np.allclose(rec.at(gap[1] + 0.5)["setpoint_vel"][1], 0.0)  # commanded again

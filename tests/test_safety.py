@@ -56,6 +56,25 @@ def test_a_formation_turning_as_one_is_left_alone():
         assert not out.changed.any(), (now, then)
 
 
+def test_a_follower_in_its_moving_slot_keeps_clear_of_a_vehicle_stopped_in_its_way():
+    """The formation flies north at 2 m/s; a follower held (zero velocity, not filtered)
+    is stopped 1.6 m ahead of the one in the slot behind it. That one is in its slot
+    (``way`` 0): judged in the formation's frame it flies on with the slot, onto the
+    stopped one, and is slowed; judged at rest it would stop at once and fly on
+    unchanged into it."""
+    pos = [[20.0, 0, -3], [1.6, 0, -3], [0.0, 0, -3]]
+    vel = [[2.0, 0, 0], [0.0, 0, 0], [2.0, 0, 0]]
+    args = (np.asarray(pos, float), np.asarray(vel, float), np.array([1, 2]),
+            np.array([[0.0, 0.0], [2.0, 0.0]]), np.array([False, True]), LIMITS,
+            np.array([np.inf, 0.0]))  # fmt: skip
+    at_rest = filter_commands(*args)
+    moving = filter_commands(*args, frame=np.array([2.0, 0.0]))
+    assert not at_rest.changed[1]
+    assert moving.changed[1]
+    # it closes on the stopped one no faster than it can stop within the gap
+    assert moving.vel[1, 0] <= stop_speed(1.6 - LIMITS.separation) + 1e-6
+
+
 def test_a_follower_flying_at_the_hovering_leader_closes_no_faster_than_it_can_stop():
     pos = [[0, 0, -3], [-2.0, 0, -3]]
     out = run_filter(pos, [[0, 0, 0], [1.5, 0, 0]], [1], [[3.0, 0.0]])
