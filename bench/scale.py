@@ -19,7 +19,7 @@ samples both processes' CPU time and RSS from /proc every second. Printed per N:
 The baseline is the first N (5 by default) in the same run: the GCS's CPU per vehicle
 against it shows what grows faster than the fleet. Run::
 
-    .venv/bin/python bench/scale.py [--counts 5,25,50,100,254] [--minutes M]
+    .venv/bin/python bench/scale.py [--counts 5,25,50,100,254] [--minutes M] [--rate HZ]
 """
 
 from __future__ import annotations

@@ -295,7 +295,12 @@ class Fleet:
         """An answer to one of the GCS's TIMESYNC requests gives the round trip; the
         vehicle's own requests (PX4 asks ten a second) and answers to another GCS on the
         link are let be, and so is the answer to a request older than one answered."""
-        if msg.tc1 != 0 and msg.ts1 > s.answered and msg.ts1 in self._timesyncs:
+        if (
+            msg.tc1 != 0
+            and msg.ts1 > s.answered
+            and msg.ts1 in self._timesyncs
+            and now >= msg.ts1 * 1e-9  # (a replayed log's answer to a later request)
+        ):
             s.answered = msg.ts1
             s.round_trip = now - msg.ts1 * 1e-9
             s.round_trip_max = max(s.round_trip_max, s.round_trip)

@@ -464,6 +464,7 @@ def step(
         acc_cmd[over] = 0.0
     vel_cmd[~fresh] = 0.0
     acc_cmd[~fresh] = 0.0
+    coast_capped = np.zeros(m, dtype=bool)
     if coast.any():
         # the slot's own motion, no correction: v_L + ψ̇ R J s_i, no faster than max_speed
         drift = ff[coast]
@@ -477,6 +478,7 @@ def step(
                 f_acc[:2] + f_racc * (s[coast] @ (r @ J).T) - f_rate * f_rate * (s[coast] @ r.T)
             )
             acc_cmd[np.flatnonzero(coast)[fast]] = 0.0
+        coast_capped[np.flatnonzero(coast)[fast]] = True
     yaw = np.full(m, psi if p.yaw == "course" else math.nan)
     last_cmd = np.where(fresh[:, None], cmd, last_cmd)
     if integrating:
@@ -489,7 +491,7 @@ def step(
         slot_pos=slot_pos,
         error=error_now,
         valid=fresh | coast,
-        saturated=over & fresh,
+        saturated=(over & fresh) | coast_capped,
         course=psi,
         course_rate=rate,
         leader_pos=lpos,

@@ -46,7 +46,9 @@ followers hold (zero velocity) until it is back, when the law restarts; the
 law restarts too when the leader's time goes back (a reboot); a cycle that
 fails holds the followers; a setpoint is re-sent between slow leader samples
 for at most ``gcs.stale_timeout``, never later; a stale or late follower is
-held, reported, and its integrator reset when it rejoins; ``shutdown`` sends
+flown on its slot's motion for ``gcs.follower_coast``, then held (a late one at
+once), reckoned on what it is sent meanwhile, reported, and its integrator
+reset when it rejoins; ``shutdown`` sends
 zero velocity and each autopilot's hold mode.
 
 Operator controls (``operate``; the web view and the console): ``hold`` pauses
@@ -397,6 +399,8 @@ class Manager:
         #: Stale followers dead-reckoned on what they were sent (_reckon): which ones,
         #: where they are taken to be and their velocity, common frame NED, m and m/s.
         self._reckoning = np.zeros(len(self.followers), dtype=bool)
+        #: The velocity last sent to each follower (zero when held), NED m/s.
+        self._sent_vel = np.zeros((len(self.followers), 3))
         self._reckoned_pos = np.zeros((len(self.followers), 3))
         self._reckoned_vel = np.zeros((len(self.followers), 3))
         self._flags: _DialectFlags | None = None  # the followers' dialects (_dialect_flags)
@@ -586,6 +590,7 @@ class Manager:
             msg = ap.velocity_setpoint(f.sysid, ms, np.zeros(3))
             self._follower_out[f.sysid] = msg
             out.append((f.sysid, msg))
+        self._sent_vel[:] = 0.0
         return out
 
     # ---- the formation cycle ----------------------------------------------------------
@@ -614,7 +619,7 @@ class Manager:
         age = np.zeros(m)
         fresh = np.zeros(m, dtype=bool)
         coasting = np.zeros(m, dtype=bool)  # stale for at most gcs.follower_coast
-        stale = np.zeros(m, dtype=bool)
+        unseen = np.zeros(m, dtype=bool)  # stale or late: reckoned (_reckon)
         flags = self._dialect_flags()
         guided = flags.guided
         for i, (f, sysid) in enumerate(zip(followers, self._follower_ids, strict=True)):
@@ -623,13 +628,14 @@ class Manager:
             if ok != (not task.stale):
                 task.stale = not ok
                 log.info("%s (%d) %s", f.name, sysid, "is stale" if task.stale else "rejoined")
+            late = self._late(f)
             in_hand = (
-                not self._late(f) and task.step == Step.READY and f.armed
+                not late and task.step == Step.READY and f.armed
                 and f.custom_mode == guided[i]
                 and sysid not in self.held and sysid not in self.operator_landed
             )  # fmt: skip
             fresh[i] = ok and in_hand
-            stale[i] = not ok
+            unseen[i] = not ok or late
             coasting[i] = (
                 not ok and in_hand and f.sample_at is not None and f.origin_offset is not None
                 and now - f.sample_at <= self.gcs.stale_timeout + self.gcs.follower_coast
@@ -651,7 +657,10 @@ class Manager:
             age[placed] = np.nan_to_num(np.clip(now - taken, 0.0, MAX_EXTRAPOLATION))
         pos += vel * age[:, None]
         local += vel * age[:, None]
-        seen = self._reckon(now, stale, pos, vel)  # pos: the stale ones' rows too
+        measured = pos.copy()  # for the record: what telemetry says
+        seen = self._reckon(now, unseen, pos, vel)  # pos: the unseen ones' rows too
+        moved = self._reckoning
+        local[moved] += pos[moved] - measured[moved]  # a PX4 one's position target with it
         if coast is None:
             coast = formation.Leader(
                 leader.boot_time,
@@ -684,8 +693,8 @@ class Manager:
         errors = np.where(fresh, np.linalg.norm(cmd.slot_pos - pos, axis=1), math.nan)
         self.last_errors = errors
         self._last_cycle = now
-        vel[np.isnan(pos[:, 0])] = math.nan
-        self._record_cycle(now, cmd, errors, pos, vel)
+        vel[np.isnan(measured[:, 0])] = math.nan
+        self._record_cycle(now, cmd, errors, measured, vel)
         return out
 
     def _setpoints(
@@ -728,6 +737,7 @@ class Manager:
             lead = 0.5 / self.gcs.telemetry_rate
             pos[flown_from] = local[rows[flown_from]] + vel[flown_from] * lead
         targets = np.array(self._follower_ids)[rows]
+        self._sent_vel[rows] = vel
         msgs = ap.velocity_setpoints(targets, self._ms(now), vel, acc, yaw, pos)
         self._moving_targets = _MovingTargets(targets, vel, acc, yaw, pos, now, msgs)
         out = list(zip(targets.tolist(), msgs, strict=True))
@@ -735,30 +745,29 @@ class Manager:
         return out
 
     def _reckon(
-        self, now: float, stale: np.ndarray, pos: np.ndarray, vel: np.ndarray
+        self, now: float, unseen: np.ndarray, pos: np.ndarray, vel: np.ndarray
     ) -> np.ndarray:
-        """Where each stale follower is taken to be, and how fast it flies: from its last
-        sample (brought to the cycle instant as the fresh ones are), on the velocities
-        the GCS has sent it since, which it takes up through a first-order lag of
-        ``formation.response_time`` (a held one slows down along its way, one flying its
-        slot's motion turns with it). ``pos`` (M, 3) is written for those rows; returns
-        the velocities (M, 3) the others are kept clear of them with (the reported ones
-        for the rest), common frame NED, m and m/s."""
+        """Where each ``unseen`` follower (stale, or late) is taken to be, and how fast it
+        flies: from its sample when it was last seen (brought to the cycle instant as the
+        fresh ones are), on the velocities the GCS has sent it since, which it takes up
+        through a first-order lag of ``formation.response_time`` (a held one slows down
+        along its way, one flying its slot's motion turns with it). One that cannot be
+        placed (a reboot forgot its origin) is not reckoned. ``pos`` (M, 3) is written
+        for those rows; returns the velocities (M, 3) the others are kept clear of them
+        with (the reported ones for the rest), common frame NED, m and m/s."""
         dt = min(max(now - self._last_cycle, 0.0), 1.0)
         seen = vel.copy()
-        started = stale & ~self._reckoning & np.all(np.isfinite(pos), axis=1)
+        placed = np.all(np.isfinite(pos), axis=1)
+        started = unseen & placed & ~self._reckoning
         self._reckoned_pos[started] = pos[started]
         self._reckoned_vel[started] = np.nan_to_num(vel[started])
-        going = stale & self._reckoning
+        going = unseen & placed & self._reckoning
         if going.any():
-            last = self.last_command
-            sent = np.zeros((len(stale), 3))
-            if last is not None:
-                sent[last.valid] = last.vel[last.valid]
             take = 1.0 - math.exp(-dt / max(self.params.response_time, 1e-3))
-            self._reckoned_vel[going] += (sent[going] - self._reckoned_vel[going]) * take
+            gap = self._sent_vel[going] - self._reckoned_vel[going]
+            self._reckoned_vel[going] += gap * take
             self._reckoned_pos[going] += self._reckoned_vel[going] * dt
-        self._reckoning = (self._reckoning & stale) | started
+        self._reckoning = going | started
         pos[self._reckoning] = self._reckoned_pos[self._reckoning]
         seen[self._reckoning] = self._reckoned_vel[self._reckoning]
         return seen

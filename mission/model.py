@@ -224,8 +224,8 @@ class Gcs:
     #: last sample, then hold, s (0: hold as soon as it is stale).
     leader_coast: float = 3.0
     #: A follower gone stale (its telemetry lost) flies on with its slot's motion (the
-    #: leader's velocity and turn, no correction) for up to this long after its last
-    #: sample, then holds, s (0: hold as soon as it is stale): one stopping at once in a
+    #: leader's velocity and turn, no correction) for up to this long once stale, then
+    #: holds, s (0: hold as soon as it is stale): one stopping at once in a
     #: moving formation would be in the way of those behind it.
     follower_coast: float = 1.0
     #: A vehicle whose answer to the GCS's TIMESYNC (asked every second) comes back later

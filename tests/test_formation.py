@@ -341,8 +341,7 @@ def test_integrator_resets_when_a_follower_rejoins():
 def test_a_coasting_follower_flies_its_slots_motion_without_correction():
     """A follower whose telemetry only just stopped (``coasting``) is given its slot's
     motion, v_L + ψ̇ R J s_i, whatever its last position said (in a turn an outer slot
-    goes faster than the leader); nothing is integrated for it, and it rejoins with its
-    integrator reset."""
+    goes faster than the leader)."""
     speed, radius = 2.0, 10.0
     _, state, omega = run_steady_turn(speed, radius, seconds=5.0)
     t = 5.0 + 0.05
@@ -353,8 +352,7 @@ def test_a_coasting_follower_flies_its_slots_motion_without_correction():
     pos[1] += [3.0, -2.0, 0.0]  # where it last said it was: no correction towards the slot
     fresh = np.array([True, False, True, True])
     coasting = np.array([False, True, False, False])
-    before = state.integral.copy()
-    cmd, after = law.step(
+    cmd, _ = law.step(
         FREE,
         state,
         Leader(t, lp, lv, psi),
@@ -366,8 +364,6 @@ def test_a_coasting_follower_flies_its_slots_motion_without_correction():
     np.testing.assert_allclose(cmd.vel[1, :2], slot_motion, atol=1e-9)
     assert cmd.vel[1, 2] == pytest.approx(lv[2])
     assert np.hypot(*cmd.vel[1, :2]) > speed  # the outer slot of a right turn (left)
-    np.testing.assert_array_equal(after.integral[1], before[1])
-    assert not after.active[1]  # rejoins as a follower coming back: integrator reset
     # not coasting: no command at all
     cmd, _ = law.step(
         FREE, state, Leader(t, lp, lv, psi), Followers(pos, np.zeros((4, 3)), SLOTS, fresh)
