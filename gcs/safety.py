@@ -136,41 +136,53 @@ def filter_commands(
     then_for = _time_to_go(ahead, then_rel)
     d_s = limits.separation
     h = limits.horizon
-    ks, js, dist, rel = _neighbours(pos, rows, active & known[rows], known, limits)
-    np.minimum.at(nearest, ks, dist)
+    k_of = np.full(len(pos), -1)  # each vehicle's row in cmd, if it is filtered here
+    filtered = active & known[rows]
+    k_of[rows[filtered]] = np.flatnonzero(filtered)
+    a, b, dist, rel = _neighbours(pos, k_of >= 0, known, limits)
+    ka, kb = k_of[a], k_of[b]
+    for k, near in ((ka, ka >= 0), (kb, kb >= 0)):
+        np.minimum.at(nearest, k[near], dist[near])
     apart = dist > 1e-6  # a vehicle at the very same point gives no direction
-    ks, js, dist, rel = ks[apart], js[apart], dist[apart], rel[apart]
-    i = rows[ks]
+    a, b, ka, kb, dist, rel = a[apart], b[apart], ka[apart], kb[apart], dist[apart], rel[apart]
     # how near a pair comes is the same seen from either of the two (the offset only
-    # changes sign; in exact arithmetic): each pair of followers is judged once, as the
-    # first found sees it
-    _, one, both = np.unique(
-        np.minimum(i, js) * len(pos) + np.maximum(i, js), return_index=True, return_inverse=True
-    )
-    ui, uj, urel = i[one], js[one], rel[one]
-    judged = dist[one] <= d_s
+    # changes sign; in exact arithmetic): each pair is judged once, from its first
+    # vehicle's side where that one is filtered, else from the second's
+    first = ka >= 0
+    ui, uj = np.where(first, a, b), np.where(first, b, a)
+    urel = np.where(first[:, None], rel, -rel)
+    judged = dist <= d_s
     for mine, my_time, theirs, their_time in (
         (now_rel[ui], now_for[ui], now_rel[uj], now_for[uj]),
         (then_rel[ui], then_for[ui], then_rel[uj], then_for[uj]),
     ):
         maybe = ~judged
-        if len(one) > MANY:
-            # the exact closest approach bounds the sampled one from below: only the pairs
-            # it puts inside the separation are sampled
-            maybe &= _closest_exact(urel, mine, my_time, theirs, their_time, h) < d_s
+        if len(a) > MANY:
+            # neither flies further than its speed for its time: a pair that cannot close
+            # the gap to the separation even head-on is let be (a formation in its slots
+            # is most of them); of the rest, the exact closest approach bounds the sampled
+            # one from below, and only the pairs it puts inside the separation are sampled
+            travel = np.minimum(my_time, h) * np.hypot(mine[:, 0], mine[:, 1])
+            travel += np.minimum(their_time, h) * np.hypot(theirs[:, 0], theirs[:, 1])
+            maybe &= dist - travel < d_s
+            near = np.flatnonzero(maybe)
+            maybe[near] = (
+                _closest_exact(
+                    urel[near], mine[near], my_time[near], theirs[near], their_time[near], h
+                )
+                < d_s
+            )
         judged[maybe] = (
             _closest(urel[maybe], mine[maybe], my_time[maybe], theirs[maybe], their_time[maybe], h)
             < d_s
         )
-    course = judged[both.reshape(-1)]
-    every = ks, js, dist, rel  # in range: what backing off (below) is kept from
-    ks, js, dist, rel = ks[course], js[course], dist[course], rel[course]
+    ks, js, dist_k, rel_k = _each_way(judged, a, b, ka, kb, dist, rel, len(pos))
     stuck = np.zeros(m, dtype=bool)
     stuck_on: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # the others, their normals
     for k in np.unique(ks):
         pair = ks == k
         j = js[pair]
-        normals, bounds = _pair_limits(j, dist[pair], rel[pair], vel, commanded, limits)
+        normals, bounds = _pair_limits(j, dist_k[pair], rel_k[pair], vel, commanded, limits)
         safe = _closest_feasible(cmd[k], normals, bounds)
         speed = math.hypot(cmd[k, 0], cmd[k, 1])
         if speed > 1e-9:
@@ -193,7 +205,7 @@ def filter_commands(
     # a deadlock (a ring of followers crossing through its centre stops nose to nose, each
     # stuck against the next): each backs off from those of them numbered before it, so
     # the first goes on and the ring opens one by one
-    k_of = np.full(len(pos), -1)
+    every = None  # every pair in range, each way: what backing off is kept from
     k_of[rows] = np.arange(m)
     for k in np.flatnonzero(stuck):
         j, normals = stuck_on[k]
@@ -205,6 +217,8 @@ def filter_commands(
         size = math.hypot(away[0], away[1])
         if size < 1e-9:
             continue
+        if every is None:
+            every = _each_way(np.ones(len(a), dtype=bool), a, b, ka, kb, dist, rel, len(pos))
         pair = every[0] == k
         n_all, bounds = _pair_limits(
             every[1][pair], every[2][pair], every[3][pair], vel, commanded, limits
@@ -238,35 +252,52 @@ def _pair_limits(
 
 
 def _neighbours(
-    pos: np.ndarray, rows: np.ndarray, filtered: np.ndarray, known: np.ndarray, limits: Limits
+    pos: np.ndarray, filtered: np.ndarray, known: np.ndarray, limits: Limits
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Every (follower k, other vehicle j) pair that counts for the filter: k ``filtered``
-    (M,), j known, horizontally nearer than ``reach`` and vertically than the
-    separation. Returns k (P,), j (P,), the horizontal distance (P,), m, and the offset
-    from k's vehicle to j (P, 2), m. Found with a k-d tree: O(N log N), not O(N²)."""
+    """Every pair of known vehicles a < b (rows of ``pos``), one or both ``filtered``
+    (N,), horizontally nearer than ``reach`` and vertically than the separation, in
+    order of (a, b). Returns a (P,), b (P,), the horizontal distance (P,), m, and the
+    offset from a to b (P, 2), m. Found with a k-d tree: O(N log N), not O(N²)."""
     empty = np.zeros(0, dtype=int)
     others = np.flatnonzero(known)
-    mine = np.flatnonzero(filtered)
-    if not len(mine) or len(others) < 2:
+    if not filtered.any() or len(others) < 2:
         return empty, empty, np.zeros(0), np.zeros((0, 2))
     if len(others) > MANY:
         near = cKDTree(pos[others, :2]).query_pairs(limits.reach, output_type="ndarray")
     else:  # a few: every pair at once is cheaper than a tree
         gap = pos[others, None, :2] - pos[None, others, :2]
         near = np.argwhere(np.triu(np.hypot(gap[..., 0], gap[..., 1]) <= limits.reach, 1))
-    pairs = others[near]
-    a, b = np.concatenate([pairs, pairs[:, ::-1]]).T  # both ways round
-    k_of = np.full(len(pos), -1)
-    k_of[rows[mine]] = mine
-    mine_first = k_of[a] >= 0
-    ks, js = k_of[a[mine_first]], b[mine_first]
-    i = rows[ks]
-    rel = pos[js, :2] - pos[i, :2]  # from k's vehicle to each other
+    a, b = others[near].T  # a < b, as both ways find them
+    rel = pos[b, :2] - pos[a, :2]
     dist = np.hypot(rel[:, 0], rel[:, 1])
-    keep = (js != i) & (dist < limits.reach) & (np.abs(pos[js, 2] - pos[i, 2]) < limits.separation)
-    order = np.lexsort((js, ks))  # by follower, then by vehicle: as they are numbered
-    order = order[keep[order]]
-    return ks[order], js[order], dist[order], rel[order]
+    keep = (filtered[a] | filtered[b]) & (dist < limits.reach)
+    keep &= np.abs(pos[b, 2] - pos[a, 2]) < limits.separation
+    keep = np.flatnonzero(keep)
+    keep = keep[np.argsort(a[keep] * len(pos) + b[keep])]
+    return a[keep], b[keep], dist[keep], rel[keep]
+
+
+def _each_way(
+    which: np.ndarray,
+    a: np.ndarray,
+    b: np.ndarray,
+    ka: np.ndarray,
+    kb: np.ndarray,
+    dist: np.ndarray,
+    rel: np.ndarray,
+    n: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The pairs ``which`` (P,) of ``_neighbours`` (of ``n`` vehicles) seen from each
+    filtered vehicle of them (``ka``, ``kb``: its row in the commands, or -1): follower
+    k (Q,), the other vehicle j (Q,), their distance (Q,), m, and the offset from k's
+    vehicle to j (Q, 2), m, in order of (k, j)."""
+    from_a, from_b = which & (ka >= 0), which & (kb >= 0)
+    ks = np.concatenate([ka[from_a], kb[from_b]])
+    js = np.concatenate([b[from_a], a[from_b]])
+    order = np.argsort(ks * n + js)
+    d = np.concatenate([dist[from_a], dist[from_b]])
+    r = np.concatenate([rel[from_a], -rel[from_b]])
+    return ks[order], js[order], d[order], r[order]
 
 
 def _time_to_go(ahead: np.ndarray, vel: np.ndarray) -> np.ndarray:

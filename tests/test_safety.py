@@ -174,6 +174,37 @@ def test_no_pair_on_a_collision_course_no_change_and_every_limit_kept(vehicles, 
             assert (a @ out.vel[k] - b).min() >= (a @ cmd[k] - b).min() - 1e-9
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.integers(50, 90), st.integers(0, 2**32 - 1))
+def test_a_large_fleet_is_filtered_as_every_pair_judged_in_turn_would_be(n, seed):
+    """Above MANY vehicles the pairs come from a k-d tree and are screened (by how far each
+    can fly, then by the exact closest approach) before they are sampled: the commands
+    are the same as with every pair found and sampled the plain way."""
+    import gcs.safety as safety
+
+    rng = np.random.default_rng(seed)
+    side = math.sqrt(n) * 1.6  # crowded: most have neighbours in reach
+    pos = np.column_stack([rng.uniform(0, side, (n, 2)), rng.choice([-3.0, -3.5, -8.0], n)])
+    pos[rng.random(n) < 0.05] = np.nan
+    vel = np.column_stack([rng.normal(0, 1.0, (n, 2)), np.zeros(n)])
+    rows = np.arange(1, n)
+    cmd = rng.normal(0, 1.5, (n - 1, 2))
+    active = rng.random(n - 1) < 0.9
+    way = np.where(rng.random(n - 1) < 0.5, rng.uniform(0, 3, n - 1), math.inf)
+    frame = rng.normal(0, 1.0, 2)
+    args = (pos, vel, rows, cmd, active, LIMITS, way, None, frame)
+    fast = filter_commands(*args)
+    plain = safety.MANY
+    try:
+        safety.MANY = 10**9
+        slow = filter_commands(*args)
+    finally:
+        safety.MANY = plain
+    np.testing.assert_array_equal(fast.changed, slow.changed)
+    np.testing.assert_allclose(fast.vel, slow.vel, atol=1e-9)
+    np.testing.assert_allclose(fast.nearest, slow.nearest, atol=1e-12)
+
+
 def test_assignment_hands_each_slot_to_the_nearest_follower():
     pos = np.array([[0.0, 1.0], [0.0, -1.0], [5.0, 5.0]])
     slots = np.array([[0.0, -1.0], [0.0, 1.0], [5.0, 5.2]])
