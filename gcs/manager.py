@@ -390,6 +390,7 @@ class Manager:
             reach=f.avoid_range,
             reaction=f.response_time,
             brake=f.approach_accel,
+            max_speed=self.params.max_speed,
         )
         self._leader_cmd = np.full(3, math.nan)  # last velocity sent to a scripted leader
         self._leader_climb = 0.0  # m/s (NED down), sent it on top of its script's velocity

@@ -86,13 +86,16 @@ class Filtered:
 class Limits:
     """What the filter keeps: ``separation`` d_s, m; ``horizon`` how far ahead a pair's
     course is judged, s; ``reach`` the horizontal range others count from, m;
-    ``reaction`` and ``brake`` the vehicles' response time, s, and braking, m/s²."""
+    ``reaction`` and ``brake`` the vehicles' response time, s, and braking, m/s²;
+    ``max_speed`` the fastest a filtered command may be, m/s (a command is looked for
+    within it, not found beyond it and cut down)."""
 
     separation: float
     horizon: float
     reach: float
     reaction: float
     brake: float
+    max_speed: float = math.inf
 
 
 def filter_commands(
@@ -156,24 +159,15 @@ def filter_commands(
         (now_rel[ui], now_for[ui], now_rel[uj], now_for[uj]),
         (then_rel[ui], then_for[ui], then_rel[uj], then_for[uj]),
     ):
-        maybe = ~judged
-        if len(a) > MANY:
-            # neither flies further than its speed for its time: a pair that cannot close
-            # the gap to the separation even head-on is let be (a formation in its slots
-            # is most of them); of the rest, the exact closest approach bounds the sampled
-            # one from below, and only the pairs it puts inside the separation are sampled
-            travel = np.minimum(my_time, h) * np.hypot(mine[:, 0], mine[:, 1])
-            travel += np.minimum(their_time, h) * np.hypot(theirs[:, 0], theirs[:, 1])
-            maybe &= dist - travel < d_s
-            near = np.flatnonzero(maybe)
-            maybe[near] = (
-                _closest_exact(
-                    urel[near], mine[near], my_time[near], theirs[near], their_time[near], h
-                )
-                < d_s
-            )
-        judged[maybe] = (
-            _closest(urel[maybe], mine[maybe], my_time[maybe], theirs[maybe], their_time[maybe], h)
+        # neither flies further than its speed for its time: a pair that cannot close the
+        # gap to the separation even head-on is let be (a formation in its slots is most
+        # of them); the rest are judged on their exact closest approach (sampled at
+        # instants, a fast crossing passed unseen between two of them)
+        travel = np.minimum(my_time, h) * np.hypot(mine[:, 0], mine[:, 1])
+        travel += np.minimum(their_time, h) * np.hypot(theirs[:, 0], theirs[:, 1])
+        near = np.flatnonzero(~judged & (dist - travel < d_s))
+        judged[near] = (
+            _closest_exact(urel[near], mine[near], my_time[near], theirs[near], their_time[near], h)
             < d_s
         )
     ks, js, dist_k, rel_k = _each_way(judged, a, b, ka, kb, dist, rel, len(pos))
@@ -183,14 +177,16 @@ def filter_commands(
         pair = ks == k
         j = js[pair]
         normals, bounds = _pair_limits(j, dist_k[pair], rel_k[pair], vel, commanded, limits)
-        safe = _closest_feasible(cmd[k], normals, bounds)
+        safe = _closest_feasible(cmd[k], normals, bounds, limits.max_speed)
         speed = math.hypot(cmd[k, 0], cmd[k, 1])
         if speed > 1e-9:
             heading = cmd[k] / speed
             lost = speed - float(safe @ heading)
             if lost > BLOCKED * speed:
                 right = np.array([-heading[1], heading[0]])  # north, east: to its right
-                aside = _closest_feasible(cmd[k] + GIVE_BACK * lost * right, normals, bounds)
+                aside = _closest_feasible(
+                    cmd[k] + GIVE_BACK * lost * right, normals, bounds, limits.max_speed
+                )
                 # boxed in, the sidestep must not break the limits worse
                 worst = min(float(np.min(normals @ safe - bounds)), 0.0)
                 if float(np.min(normals @ aside - bounds)) >= worst - 1e-12:
@@ -223,7 +219,7 @@ def filter_commands(
         n_all, bounds = _pair_limits(
             every[1][pair], every[2][pair], every[3][pair], vel, commanded, limits
         )
-        back = _closest_feasible(GIVE_WAY_SPEED * away / size, n_all, bounds)
+        back = _closest_feasible(GIVE_WAY_SPEED * away / size, n_all, bounds, limits.max_speed)
         # boxed in, backing off must not break the limits worse than staying
         if (
             float(np.min(n_all @ back - bounds))
@@ -308,11 +304,7 @@ def _time_to_go(ahead: np.ndarray, vel: np.ndarray) -> np.ndarray:
     return np.where(np.isnan(t), math.inf, t)
 
 
-#: Instants the way a pair is about to fly is judged at, as fractions of the horizon.
-_SAMPLES = np.linspace(0.0, 1.0, 31)
-
-
-def _closest(
+def _closest_exact(
     rel_pos: np.ndarray,
     mine: np.ndarray,
     my_times: np.ndarray,
@@ -322,25 +314,9 @@ def _closest(
 ) -> np.ndarray:
     """How near each pair comes within ``horizon`` s if each flies its velocity (``mine``,
     ``theirs`` (P, 2)) for its time (``my_times``, ``their_times`` (P,), s; then stops where
-    it is), m; ``rel_pos`` (P, 2) from the first of each pair to the second."""
-    t = _SAMPLES * horizon  # (S,)
-    me = np.minimum(t[None, :], my_times[:, None])[:, :, None] * mine[:, None, :]  # (P, S, 2)
-    them = np.minimum(t[None, :], their_times[:, None])[:, :, None] * theirs[:, None, :]
-    gap = rel_pos[:, None, :] + them - me  # (P, S, 2)
-    return np.min(np.hypot(gap[..., 0], gap[..., 1]), axis=1, initial=math.inf)
-
-
-def _closest_exact(
-    rel_pos: np.ndarray,
-    mine: np.ndarray,
-    my_times: np.ndarray,
-    theirs: np.ndarray,
-    their_times: np.ndarray,
-    horizon: float,
-) -> np.ndarray:
-    """``_closest`` over the whole horizon, not at its samples (so never larger), m: each
-    pair's offset moves linearly between the instants either stops, so its least norm
-    on each of those (at most three) pieces is a projection."""
+    it is), m; ``rel_pos`` (P, 2) from the first of each pair to the second. Exact: the
+    pair's offset moves linearly between the instants either stops, so its least norm on
+    each of those (at most three) pieces is a projection."""
     t1 = np.minimum(np.minimum(my_times, their_times), horizon)
     t2 = np.minimum(np.maximum(my_times, their_times), horizon)
     best = np.full(len(rel_pos), math.inf)
@@ -368,28 +344,70 @@ def _stop_speed(gap: np.ndarray, reaction: float, brake: float) -> np.ndarray:
     return np.where(gap <= 0.0, gap / reaction, closing)
 
 
-def _closest_feasible(v: np.ndarray, normals: np.ndarray, bounds: np.ndarray) -> np.ndarray:
-    """The 2-vector closest to ``v`` with normals @ x ≥ bounds (rows); where no vector
-    meets them all (a vehicle boxed in), the one that breaks the worst of them least."""
-    if np.all(normals @ v >= bounds - 1e-12):
+#: Sides of the polygon (inscribed in the max_speed circle) a filtered command is kept in.
+_SIDES = 16
+_SIDE_NORMALS = -np.column_stack(
+    [
+        np.cos(np.arange(_SIDES) * 2 * math.pi / _SIDES),
+        np.sin(np.arange(_SIDES) * 2 * math.pi / _SIDES),
+    ]
+)
+#: Boxed in, each m/s of change from the command asked for costs this much slack (m/s):
+#: the least bad command is not bought with a dash far to the side for a little more.
+_CHANGE_COST = 0.1
+
+
+def _closest_feasible(
+    v: np.ndarray, normals: np.ndarray, bounds: np.ndarray, max_speed: float = math.inf
+) -> np.ndarray:
+    """The 2-vector closest to ``v`` with normals @ x ≥ bounds (rows) and no faster than
+    ``max_speed`` (within the inscribed polygon of _SIDES sides); where no vector meets
+    them all (a vehicle boxed in), the one that breaks the worst of them least, less
+    _CHANGE_COST for each m/s it is changed by (in each axis), within the speed."""
+    if np.all(normals @ v >= bounds - 1e-12) and math.hypot(v[0], v[1]) <= max_speed:
         return v
-    candidates = [v + max(b - nrm @ v, 0.0) * nrm for nrm, b in zip(normals, bounds, strict=True)]
     k = len(bounds)
-    for a in range(k):
-        for b in range(a + 1, k):
-            basis = np.array([normals[a], normals[b]])
-            if abs(np.linalg.det(basis)) > 1e-9:
-                candidates.append(np.linalg.solve(basis, np.array([bounds[a], bounds[b]])))
-    cands = np.array(candidates)
-    ok = np.min(cands @ normals.T - bounds, axis=1) >= -1e-9
+    nrm, bnd = normals, bounds
+    if math.isfinite(max_speed):  # the speed limit as half-planes too: -u · x ≥ -s cos(π/K)
+        nrm = np.vstack([normals, _SIDE_NORMALS])
+        bnd = np.concatenate([bounds, np.full(_SIDES, -max_speed * math.cos(math.pi / _SIDES))])
+    # the least change is v itself, a projection onto one limit, or a corner of two
+    projections = v + np.maximum(bnd - nrm @ v, 0.0)[:, None] * nrm
+    a, b = np.triu_indices(len(bnd), 1)
+    det = nrm[a, 0] * nrm[b, 1] - nrm[a, 1] * nrm[b, 0]
+    two = np.abs(det) > 1e-9
+    a, b, det = a[two], b[two], det[two]
+    corners = np.column_stack(
+        [
+            (bnd[a] * nrm[b, 1] - bnd[b] * nrm[a, 1]) / det,
+            (nrm[a, 0] * bnd[b] - nrm[b, 0] * bnd[a]) / det,
+        ]
+    )
+    cands = np.vstack([projections, corners])
+    ok = np.min(cands @ nrm.T - bnd, axis=1) >= -1e-9
     if ok.any():
         return cands[np.flatnonzero(ok)[np.argmin(np.linalg.norm(cands[ok] - v, axis=1))]]
-    # boxed in: maximise the smallest slack t (normals @ x − t ≥ bounds), a small LP
+    # boxed in: maximise the smallest slack t (normals @ x − t ≥ bounds) less the change
+    # (x, y, t, |x − v_x|, |y − v_y|), a small LP; the speed limit kept exactly
+    sides = len(bnd) - k
+    a_ub = np.vstack(
+        [
+            np.column_stack([-normals, np.ones(k), np.zeros((k, 2))]),
+            np.column_stack([-nrm[k:], np.zeros((sides, 3))]),
+            [
+                [1.0, 0, 0, -1.0, 0],
+                [-1.0, 0, 0, -1.0, 0],
+                [0, 1.0, 0, 0, -1.0],
+                [0, -1.0, 0, 0, -1.0],
+            ],
+        ]
+    )
+    b_ub = np.concatenate([-bounds, -bnd[k:], [v[0], -v[0], v[1], -v[1]]])
     lp = linprog(
-        c=[0.0, 0.0, -1.0],
-        A_ub=np.column_stack([-normals, np.ones(k)]),
-        b_ub=-bounds,
-        bounds=[(None, None)] * 3,
+        c=[0.0, 0.0, -1.0, _CHANGE_COST, _CHANGE_COST],
+        A_ub=a_ub,
+        b_ub=b_ub,
+        bounds=[(None, None)] * 3 + [(0, None)] * 2,
         method="highs",
     )
     return lp.x[:2] if lp.status == 0 else v

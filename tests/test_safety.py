@@ -101,10 +101,32 @@ def test_two_followers_head_on_each_give_way_and_both_keep_right():
 
 
 def test_a_follower_boxed_in_gets_the_least_bad_command():
-    """Pushed from both sides inside d_s: no command meets both, the least broken wins."""
+    """Pushed from both sides inside d_s: no command meets both, the least broken wins;
+    flying on along the gap between them breaks neither worse, so it is let be (not a
+    dash to one side for a little more room from the other)."""
     pos = [[0, 0, -3], [0, 0.5, -3], [0, -0.5, -3]]
     out = run_filter(pos, np.zeros((3, 3)), [0], [[1.0, 0.0]])
-    assert np.all(np.isfinite(out.vel)) and out.changed[0]
+    np.testing.assert_allclose(out.vel[0], [1.0, 0.0], atol=1e-9)
+    # one of them nearer: the least broken is away from it, no faster than it must
+    pos = [[0, 0, -3], [0, 0.3, -3], [0, -0.6, -3]]
+    out = run_filter(pos, np.zeros((3, 3)), [0], [[1.0, 0.0]])
+    assert out.changed[0] and out.vel[0, 1] < 0.0
+    assert np.all(np.isfinite(out.vel)) and np.hypot(*out.vel[0]) < 2.0
+
+
+def test_a_follower_squeezed_front_and_back_is_not_sent_off_sideways_beyond_max_speed():
+    """One ahead hovering and one behind closing at 2 m/s, both 1.3 m off and 1 cm to the
+    side: no command keeps both limits but one far out to the side (the two limits'
+    lines meet tens of m/s away: without a speed limit, 67 m/s west). Within max_speed
+    none does, so it gets the least bad one: 1 m/s on, midway between the two limits,
+    not a dash sideways (measured in a dense block: 37 m/s east, cut down to 5 m/s, into
+    the next column)."""
+    limits = Limits(**{**LIMITS.__dict__, "max_speed": 5.0})
+    pos = np.array([[0.0, 0, -3], [1.3, 0.01, -3], [-1.3, 0.01, -3]])
+    vel = np.array([[0.0, 0, 0], [0.0, 0, 0], [2.0, 0, 0]])
+    out = filter_commands(pos, vel, np.array([0]), np.array([[1.0, 0.0]]), np.ones(1, bool),
+                          limits)  # fmt: skip
+    np.testing.assert_allclose(out.vel[0], [1.0, 0.0], atol=1e-6)
 
 
 def test_vehicles_far_apart_vertically_or_unknown_or_inactive_do_not_count():

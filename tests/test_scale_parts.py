@@ -235,11 +235,11 @@ _vec = st.tuples(st.floats(-5, 5), st.floats(-5, 5))
 
 @settings(max_examples=300)
 @given(_vec, _vec, _vec, st.floats(0, 3), st.floats(0, 3), st.floats(0.1, 3))
-def test_the_exact_closest_approach_never_exceeds_the_sampled_one(rel, mine, theirs, t1, t2, h):
+def test_the_closest_approach_is_exact(rel, mine, theirs, t1, t2, h):
+    """Against 3001 instants over the horizon (the filter judges on it: sampled at 31, a
+    fast crossing passed unseen between two of them)."""
     args = (np.array([rel]), np.array([mine]), np.array([t1]), np.array([theirs]), np.array([t2]))
     exact = safety._closest_exact(*args, h)[0]
-    sampled = safety._closest(*args, h)[0]
-    assert exact <= sampled + 1e-9
     fine = np.linspace(0.0, h, 3001)
     me = np.minimum(fine, t1)[:, None] * mine
     them = np.minimum(fine, t2)[:, None] * theirs
