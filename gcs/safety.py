@@ -155,21 +155,27 @@ def filter_commands(
     ui, uj = np.where(first, a, b), np.where(first, b, a)
     urel = np.where(first[:, None], rel, -rel)
     judged = dist <= d_s
-    for mine, my_time, theirs, their_time in (
-        (now_rel[ui], now_for[ui], now_rel[uj], now_for[uj]),
-        (then_rel[ui], then_for[ui], then_rel[uj], then_for[uj]),
-    ):
-        # neither flies further than its speed for its time: a pair that cannot close the
-        # gap to the separation even head-on is let be (a formation in its slots is most
-        # of them); the rest are judged on their exact closest approach (sampled at
-        # instants, a fast crossing passed unseen between two of them)
-        travel = np.minimum(my_time, h) * np.hypot(mine[:, 0], mine[:, 1])
-        travel += np.minimum(their_time, h) * np.hypot(theirs[:, 0], theirs[:, 1])
-        near = np.flatnonzero(~judged & (dist - travel < d_s))
-        judged[near] = (
-            _closest_exact(urel[near], mine[near], my_time[near], theirs[near], their_time[near], h)
-            < d_s
+    # each pair as it flies now and as it is about to, at once: rows [now; then]
+    mine = np.concatenate([now_rel[ui], then_rel[ui]])
+    theirs = np.concatenate([now_rel[uj], then_rel[uj]])
+    my_time = np.concatenate([now_for[ui], then_for[ui]])
+    their_time = np.concatenate([now_for[uj], then_for[uj]])
+    # neither flies further than its speed for its time: a pair that cannot close the gap
+    # to the separation even head-on is let be (a formation in its slots is most of them);
+    # the rest are judged on their exact closest approach (sampled at instants, a fast
+    # crossing passed unseen between two of them)
+    travel = np.minimum(my_time, h) * np.hypot(mine[:, 0], mine[:, 1])
+    travel += np.minimum(their_time, h) * np.hypot(theirs[:, 0], theirs[:, 1])
+    near = np.flatnonzero(~np.tile(judged, 2) & (np.tile(dist, 2) - travel < d_s))
+    closes = np.zeros(2 * len(a), dtype=bool)
+    closes[near] = (
+        _closest_exact(
+            np.tile(urel, (2, 1))[near], mine[near], my_time[near], theirs[near],
+            their_time[near], h,
         )
+        < d_s
+    )  # fmt: skip
+    judged |= closes[: len(a)] | closes[len(a) :]
     ks, js, dist_k, rel_k = _each_way(judged, a, b, ka, kb, dist, rel, len(pos))
     stuck = np.zeros(m, dtype=bool)
     stuck_on: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # the others, their normals
