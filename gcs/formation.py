@@ -477,8 +477,8 @@ def step(
             acc_cmd[coast, :2] = (
                 f_acc[:2] + f_racc * (s[coast] @ (r @ J).T) - f_rate * f_rate * (s[coast] @ r.T)
             )
-            acc_cmd[np.flatnonzero(coast)[fast]] = 0.0
         coast_capped[np.flatnonzero(coast)[fast]] = True
+        acc_cmd[coast_capped] = 0.0
     yaw = np.full(m, psi if p.yaw == "course" else math.nan)
     last_cmd = np.where(fresh[:, None], cmd, last_cmd)
     if integrating:

@@ -58,8 +58,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment, linprog
 from scipy.spatial import cKDTree
 
-#: Above this many vehicles (or pairs) a k-d tree finds the pairs and the exact closest
-#: approach screens them; below, the plain ways are cheaper.
+#: Above this many vehicles a k-d tree finds the pairs in range; below, every pair at once
+#: is cheaper.
 MANY = 48
 #: A command that lost more than this fraction of its speed is blocked ...
 BLOCKED = 0.5
@@ -170,11 +170,10 @@ def filter_commands(
     closes = np.zeros(2 * len(a), dtype=bool)
     closes[near] = (
         _closest_exact(
-            np.tile(urel, (2, 1))[near], mine[near], my_time[near], theirs[near],
-            their_time[near], h,
+            urel[near % len(a)], mine[near], my_time[near], theirs[near], their_time[near], h
         )
         < d_s
-    )  # fmt: skip
+    )
     judged |= closes[: len(a)] | closes[len(a) :]
     ks, js, dist_k, rel_k = _each_way(judged, a, b, ka, kb, dist, rel, len(pos))
     stuck = np.zeros(m, dtype=bool)
@@ -208,10 +207,11 @@ def filter_commands(
     # stuck against the next): each backs off from those of them numbered before it, so
     # the first goes on and the ring opens one by one
     every = None  # every pair in range, each way: what backing off is kept from
-    k_of[rows] = np.arange(m)
+    row_of = np.full(len(pos), -1)  # each vehicle's row in cmd, filtered or not
+    row_of[rows] = np.arange(m)
     for k in np.flatnonzero(stuck):
         j, normals = stuck_on[k]
-        first = k_of[j]
+        first = row_of[j]
         before = (first >= 0) & (first < k) & stuck[np.maximum(first, 0)]
         if not before.any():
             continue
@@ -257,9 +257,10 @@ def _neighbours(
     pos: np.ndarray, filtered: np.ndarray, known: np.ndarray, limits: Limits
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Every pair of known vehicles a < b (rows of ``pos``), one or both ``filtered``
-    (N,), horizontally nearer than ``reach`` and vertically than the separation, in
-    order of (a, b). Returns a (P,), b (P,), the horizontal distance (P,), m, and the
-    offset from a to b (P, 2), m. Found with a k-d tree: O(N log N), not O(N²)."""
+    (N,), horizontally nearer than ``reach`` and vertically than the separation, in no
+    order (``_each_way`` orders them). Returns a (P,), b (P,), the horizontal distance
+    (P,), m, and the offset from a to b (P, 2), m. Found with a k-d tree: O(N log N),
+    not O(N²)."""
     empty = np.zeros(0, dtype=int)
     others = np.flatnonzero(known)
     if not filtered.any() or len(others) < 2:
@@ -274,8 +275,6 @@ def _neighbours(
     dist = np.hypot(rel[:, 0], rel[:, 1])
     keep = (filtered[a] | filtered[b]) & (dist < limits.reach)
     keep &= np.abs(pos[b, 2] - pos[a, 2]) < limits.separation
-    keep = np.flatnonzero(keep)
-    keep = keep[np.argsort(a[keep] * len(pos) + b[keep])]
     return a[keep], b[keep], dist[keep], rel[keep]
 
 
