@@ -137,10 +137,12 @@ def test_vehicles_far_apart_vertically_or_unknown_or_inactive_do_not_count():
     assert not out.changed.any()
 
 
-def nearest_approach(rel_pos, rel_vel, horizon, steps=3000):
-    """The nearest a pair comes in ``horizon`` s, sampled (independent of the module)."""
-    t = np.linspace(0.0, horizon, steps)[:, None]
-    return float(np.min(np.linalg.norm(rel_pos[None, :] + rel_vel[None, :] * t, axis=1)))
+def nearest_approach(rel_pos, rel_vel, horizon):
+    """The nearest a pair comes in ``horizon`` s flying on, exactly (as the filter judges
+    it; independent of the module): the offset r + w t at its least, t in [0, horizon]."""
+    ww = float(rel_vel @ rel_vel)
+    t = 0.0 if ww == 0.0 else min(max(-float(rel_pos @ rel_vel) / ww, 0.0), horizon)
+    return float(np.linalg.norm(rel_pos + rel_vel * t))
 
 
 @settings(max_examples=200, deadline=None)
@@ -180,7 +182,7 @@ def test_no_pair_on_a_collision_course_no_change_and_every_limit_kept(vehicles, 
                     nearest_approach(rel, vel[j, :2] - vel[i, :2], LIMITS.horizon),
                     nearest_approach(rel, intent[j] - intent[i], LIMITS.horizon),
                 )
-                < 0.9 - 1e-3
+                < 0.9
             )
             if on_course:
                 normals.append(-rel / d)
