@@ -225,9 +225,10 @@ class Gcs:
     leader_coast: float = 3.0
     #: A follower gone stale (its telemetry lost) flies on with its slot's motion (the
     #: leader's velocity and turn, no correction) for up to this long once stale, then
-    #: holds, s (0: hold as soon as it is stale): one stopping at once in a
-    #: moving formation would be in the way of those behind it.
-    follower_coast: float = 1.0
+    #: holds, s (0: hold as soon as it is stale): one stopping in a moving formation is
+    #: in the way of those behind it. The default holds it as it is named lost
+    #: (``LOST_AFTER`` out of hand, gcs/manager.py).
+    follower_coast: float = 3.0
     #: A vehicle whose answer to the GCS's TIMESYNC (asked every second) comes back later
     #: than this is late, and with it its telemetry: the GCS holds it (a late leader:
     #: every follower) until an answer is on time again, s. The default is a way back

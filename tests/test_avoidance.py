@@ -154,14 +154,22 @@ def block(n: int) -> Mission:
     })  # fmt: skip
 
 
-def test_followers_falling_silent_in_a_dense_moving_block_are_not_run_into():
-    """33 vehicles 2 m apart flying at 2 m/s; from 2 s into the formation, every 0.5 s
-    another follower's telemetry is lost for 0.8 s (a simulator or a radio falling
-    behind: seen at 254 vehicles live). Each flies on with its slot's motion while
-    briefly stale (``gcs.follower_coast``) and is reckoned on what it is sent, so
-    nobody is run into: every two vehicles stay 1.2 m apart, by the simulator's own
-    positions. Held at once instead, a follower stopping in the block was run into by
-    the one behind it (0.35 m)."""
+@pytest.mark.parametrize(
+    ("silent_for", "every", "apart"),
+    [((0.8, 0.8), 0.5, 1.2), ((2.0, 3.0), 1.0, 0.8)],
+    ids=["briefly", "for_seconds"],
+)
+def test_followers_falling_silent_in_a_dense_moving_block_are_not_run_into(
+    silent_for, every, apart
+):
+    """33 vehicles 2 m apart flying at 2 m/s; from 2 s into the formation, every ``every``
+    s another follower's telemetry is lost for ``silent_for`` s (a simulator or a radio
+    falling behind: seen at 254 vehicles live). Each flies on with its slot's motion
+    while stale (``gcs.follower_coast``, 3 s) and is reckoned on what it is sent, so
+    nobody is run into, by the simulator's own positions: every two vehicles stay 1.2 m
+    apart with silences of 0.8 s (held at once instead, a follower stopping in the block
+    was run into by the one behind it: 0.35 m), 0.8 m with silences of 2-3 s (0.90-1.30 m
+    over six seeds; held after 1 s of coasting, 0.08-0.64 m)."""
     mission = block(33)
     rng = random.Random(1)
     silent: dict[int, float] = {}  # sysid: until (simulation time)
@@ -175,8 +183,8 @@ def test_followers_falling_silent_in_a_dense_moving_block_are_not_run_into():
         if start is None or sim.t < start + 0.5:
             return
         if sim.t >= start + 2.0 and sim.t >= seen["next"]:
-            seen["next"] = sim.t + 0.5
-            silent[rng.randrange(2, mission_size + 1)] = sim.t + 0.8
+            seen["next"] = sim.t + every
+            silent[rng.randrange(2, mission_size + 1)] = sim.t + rng.uniform(*silent_for)
         d, _ = cKDTree(sim.vehicles.pos[:, :2]).query(sim.vehicles.pos[:, :2], k=2)
         seen["closest"] = min(seen["closest"], float(d[:, 1].min()))
 
@@ -184,4 +192,4 @@ def test_followers_falling_silent_in_a_dense_moving_block_are_not_run_into():
     result = fly_offline(mission, on_frame=on_frame, keep=keep)
     assert result.summary["phase"] == "done" and result.summary["lost"] == []
     assert len(silent) >= 20  # followers that fell silent
-    assert seen["closest"] >= 1.2, seen
+    assert seen["closest"] >= apart, seen

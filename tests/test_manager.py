@@ -428,13 +428,15 @@ def test_a_supervision_fault_ends_the_flight_in_a_hold_and_fails_it(flavour, mon
     assert np.all(np.linalg.norm(last["vel"][:, :2], axis=1) < 0.1)
 
 
+@pytest.mark.parametrize("coast", [None, 1.0], ids=["default", "coast_1s"])
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
-def test_follower_drop_out_is_reported_held_and_rejoins(flavour, caplog):
+def test_follower_drop_out_is_reported_coasted_held_and_rejoins(flavour, coast, caplog):
     """A follower's telemetry lost for 3 s: stale after gcs.stale_timeout (0.5 s), it flies
-    on with its slot's motion (the leader's 1.5 m/s) for gcs.follower_coast (1 s), then
-    is told zero velocity while the others fly on; commanded again when it is back.
-    Meanwhile the GCS reckons it on what it sends it: within 0.5 m of where it really is
-    (its position target on PX4 moves on with it, so it does fly its slot's motion)."""
+    on with its slot's motion (the leader's 1.5 m/s) for gcs.follower_coast while the
+    others fly on: by default (3 s, held only as it is named lost) for the whole gap;
+    with 1 s, then told zero velocity. Commanded again when it is back. Meanwhile the
+    GCS reckons it on what it sends it: within 0.5 m of where it really is (its position
+    target on PX4 moves on with it, so it does fly its slot's motion)."""
     rec = Recorder()
     gap = (8.0, 11.0)
 
@@ -442,20 +444,24 @@ def test_follower_drop_out_is_reported_held_and_rejoins(flavour, caplog):
         t_rel = rec.rows[-1]["t_rel"] if rec.rows else None
         return not (sysid == 2 and t_rel is not None and gap[0] <= t_rel < gap[1])
 
+    mission = short(seconds=25.0)
+    if coast is not None:
+        mission = replace(mission, gcs=replace(mission.gcs, follower_coast=coast))
     with caplog.at_level("INFO", logger="gcs.manager"):
-        result = fly_offline(short(seconds=25.0), flavour=flavour, on_frame=rec, keep=keep)
+        result = fly_offline(mission, flavour=flavour, on_frame=rec, keep=keep)
     assert "follower1 (2) is stale" in caplog.text and "follower1 (2) rejoined" in caplog.text
     assert result.summary["lost"] == []  # 2.5 s stale: under LOST_AFTER
-    for row in rec.between(gap[0] + 0.6, gap[0] + 1.4):
+    flown = gap[1] if coast is None else gap[0] + 0.5 + coast  # on its slot's motion until
+    for row in rec.between(gap[0] + 0.6, flown - 0.1):
         np.testing.assert_allclose(row["setpoint_vel"][1], [1.5, 0.0, 0.0], atol=0.05)
-    assert rec.at(gap[0] + 1.4)["vel"][1, 0] > 1.3  # it flies them
+    assert rec.at(flown - 0.1)["vel"][1, 0] > 1.3  # it flies them
     for row in rec.between(gap[0] + 0.6, gap[1]):
         truth = row["pos"][1] - row["pos"][0]  # from the leader, fresh all along
         taken = row["reckoned"][0] - row["seen"][0]
         assert np.hypot(*(taken - truth)[:2]) < 0.5, (row["t_rel"], taken, truth)
-    for row in rec.between(gap[0] + 1.6, gap[1]):
-        assert np.allclose(row["setpoint_vel"][1], 0.0)  # held while unseen
         assert not np.allclose(row["setpoint_vel"][2], 0.0)  # the others fly on
+    for row in rec.between(flown + 0.1, gap[1]):
+        assert np.allclose(row["setpoint_vel"][1], 0.0)  # held while unseen
     assert not np.allclose(rec.at(gap[1] + 0.5)["setpoint_vel"][1], 0.0)  # commanded again
     assert rec.at(gap[1] + 8.0)["errors"][0] < 0.3
 
