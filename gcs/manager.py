@@ -46,8 +46,8 @@ followers hold (zero velocity) until it is back, when the law restarts; the
 law restarts too when the leader's time goes back (a reboot); a cycle that
 fails holds the followers; a setpoint is re-sent between slow leader samples
 for at most ``gcs.stale_timeout``, never later; a stale or late follower is
-flown on its slot's motion for ``gcs.follower_coast``, then held (a late one at
-once), reckoned on what it is sent meanwhile, reported, and its integrator
+flown on its slot's motion for ``gcs.follower_coast`` (since it went stale, or
+was found late), then held, reckoned on what it is sent meanwhile, reported, and its integrator
 reset when it rejoins; ``shutdown`` sends
 zero velocity and each autopilot's hold mode.
 
@@ -64,7 +64,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import Counter, deque
+from collections import Counter
 from dataclasses import dataclass, replace
 from enum import Enum
 
@@ -72,6 +72,7 @@ import numpy as np
 
 from gcs import autopilots as ap
 from gcs import drag, formation, safety
+from gcs.commands import COMMAND_RETRY, Commands, result_name
 from gcs.fleet import Fleet, VehicleState
 from gcs.metrics import FlightMetrics
 from mission.model import Mission
@@ -82,23 +83,12 @@ log = logging.getLogger("gcs.manager")
 
 Outgoing = tuple[int, Message | Packed]
 
-#: Seconds between retries of an unacknowledged command, and of mode/arm requests.
-COMMAND_RETRY = 1.0
+#: Seconds between retries of mode/arm requests (commands: gcs/commands.py).
 MODE_RETRY = 1.5
 ARM_RETRY = 2.0
 #: A vehicle heard (HEARTBEAT) without positions in flight is asked for its streams again
 #: this often, s (a rebooted autopilot has forgotten them).
 STREAM_RETRY = 2.0
-#: Give up re-sending one command after this many tries (the step retries it later).
-COMMAND_TRIES = 5
-#: Each retry waits twice as long as the last, up to this, s (a busy vehicle or link is
-#: not flooded): a command is given up about 15 s after it was first sent.
-COMMAND_BACKOFF_MAX = 4.0
-#: At most this many commands (mode changes aside) wait for their ACKs at once, over the
-#: whole fleet: 254 vehicles are brought up in waves, not with 1500 COMMAND_LONGs at once.
-COMMAND_WINDOW = 32
-#: Which commands get a place in the window first (by their label's first word).
-_URGENCY = {"takeoff": 0, "arm": 1, "mode": 2}
 #: Vehicles sent to ``BROADCAST`` (the HEARTBEAT): once on every link, to every peer.
 BROADCAST = 0
 #: With more vehicles than this, the live status counts them per state instead of a
@@ -163,97 +153,6 @@ class Step(Enum):
     READY = "ready"
 
 
-@dataclass
-class _Pending:
-    msg: Message
-    label: str
-    sent_at: float | None = None
-    tries: int = 0
-
-
-class Commands:
-    """COMMAND_LONGs in flight: one at a time per vehicle (ACKs carry only the command id),
-    at most COMMAND_WINDOW over the fleet besides mode changes (which never wait: a hold or
-    a land must not queue behind stream requests); re-sent until acknowledged, each retry
-    after twice the wait of the last (COMMAND_RETRY, 2, 4, 4 s), COMMAND_TRIES times at
-    most."""
-
-    def __init__(self, window: int = COMMAND_WINDOW) -> None:
-        self._queues: dict[int, deque[_Pending]] = {}
-        self.window = window
-        #: Last result per (sysid, label): (MAV_RESULT, GCS time).
-        self.results: dict[tuple[int, str], tuple[int, float]] = {}
-
-    def submit(self, sysid: int, msg: Message, label: str) -> None:
-        q = self._queues.setdefault(sysid, deque())
-        if any(p.label == label for p in q):
-            return
-        q.append(_Pending(msg, label))
-
-    def busy(self, sysid: int, label: str | None = None) -> bool:
-        q = self._queues.get(sysid, ())
-        return any(label is None or p.label == label for p in q)
-
-    @property
-    def in_flight(self) -> int:
-        """Commands sent and not yet acknowledged (nor given up)."""
-        return sum(1 for q in self._queues.values() if q and q[0].sent_at is not None)
-
-    def on_ack(self, sysid: int, msg: Message, now: float) -> str | None:
-        q = self._queues.get(sysid)
-        if not q or q[0].msg.command != msg.command or q[0].sent_at is None:
-            return None
-        if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
-            q[0].sent_at = now  # keep waiting, do not re-send
-            return None
-        head = q.popleft()
-        self.results[(sysid, head.label)] = (msg.result, now)
-        if msg.result != mavlink.MAV_RESULT_ACCEPTED:
-            log.info("%d: %s -> %s", sysid, head.label, _result_name(msg.result))
-        return head.label
-
-    def tick(self, now: float) -> list[Outgoing]:
-        out: list[Outgoing] = []
-        free = self.window - self.in_flight
-        heads = [(sysid, q) for sysid, q in self._queues.items() if q]
-        # a place in the window goes first to what a vehicle must have now: an armed
-        # vehicle's takeoff before its auto-disarm, then arming and modes, then the rest
-        heads.sort(key=lambda h: _URGENCY.get(h[1][0].label.split(" ")[0], len(_URGENCY)))
-        for sysid, q in heads:
-            head = q[0]
-            if head.sent_at is None:
-                # a mode change (hold, land, guided) never waits: the others take turns
-                if not head.label.startswith("mode "):
-                    if free <= 0:
-                        continue  # waits for a place in the window
-                    free -= 1
-            elif now - head.sent_at < _backoff(head.tries):
-                continue
-            if head.tries >= COMMAND_TRIES:
-                log.warning("%d: %s not acknowledged after %d tries", sysid, head.label, head.tries)
-                self.results[(sysid, head.label)] = (-1, now)
-                q.popleft()
-                continue
-            if head.tries:
-                log.info("%d: %s: no ACK, retry %d", sysid, head.label, head.tries)
-            head.tries += 1
-            head.sent_at = now
-            out.append((sysid, head.msg))
-        return out
-
-    def result(self, sysid: int, label: str) -> int | None:
-        r = self.results.get((sysid, label))
-        return r[0] if r else None
-
-    def forget(self, sysid: int, label: str) -> None:
-        self.results.pop((sysid, label), None)
-
-
-def _backoff(tries: int) -> float:
-    """How long a command sent ``tries`` times waits for its ACK before it is sent again, s."""
-    return min(COMMAND_RETRY * 2 ** (tries - 1), COMMAND_BACKOFF_MAX)
-
-
 def _airborne(s: VehicleState) -> bool:
     """Armed, flying and no longer climbing: EXTENDED_SYS_STATE says it is in the air (or,
     without it, it is 1 m above its origin) and its vertical speed is under 0.3 m/s."""
@@ -300,11 +199,6 @@ def _ready(s: VehicleState, task: _Task) -> bool:
     return task.step == Step.READY and s.origin_offset is not None
 
 
-def _result_name(result: int) -> str:
-    entry = mavlink.enums["MAV_RESULT"].get(result)
-    return entry.name if entry is not None else f"result {result}"
-
-
 @dataclass(frozen=True)
 class Cycle:
     """One control cycle for the record: common frame NED, SI; rows in mission order.
@@ -338,6 +232,7 @@ class _Task:
     target: np.ndarray | None = None  # PX4: local position setpoint while climbing/ready
     stale: bool = False
     late: bool = False  # its last TIMESYNC round trip over gcs.max_round_trip
+    late_since: float = 0.0  # when it was found late, GCS s
     origin_next: float = 0.0  # next GPS_GLOBAL_ORIGIN / HOME_POSITION request
     param_tries: int = 0  # PARAM_SETs of the setpoint-loss action sent so far
     reboots: int = 0  # the vehicle's reboots (fleet.py) this task knows of
@@ -520,7 +415,7 @@ class Manager:
         if msg.get_type() == "COMMAND_ACK":
             if msg.command == mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
                 log.warning("%s (%d): reboot -> %s", state.name, state.sysid,
-                            _result_name(msg.result))  # fmt: skip
+                            result_name(msg.result))  # fmt: skip
             self.commands.on_ack(state.sysid, msg, now)
         elif msg.get_type() == "STATUSTEXT" and msg.severity <= mavlink.MAV_SEVERITY_WARNING:
             log.info("%s (%d) says: %s", state.name, state.sysid, state.texts[-1][2])
@@ -549,7 +444,7 @@ class Manager:
         of its guided mode" (this last only for those the GCS flies) — or None."""
         if not s.fresh(now, self.gcs.stale_timeout):
             return "stale"
-        if self._late(s):
+        if self._late(s, now):
             return "late"
         if not s.armed:
             return "disarmed"
@@ -557,16 +452,17 @@ class Manager:
             return "out of its guided mode"
         return None
 
-    def _late(self, s: VehicleState) -> bool:
+    def _late(self, s: VehicleState, now: float) -> bool:
         """Whether its last TIMESYNC answer came back after ``gcs.max_round_trip``: its
         telemetry is then taken to be that late too (a radio's or a loaded machine's
-        queue), too late to steer anyone by. Each change is logged, and a vehicle once
-        late is named in the summary."""
+        queue), too late to steer anyone by. Each change is logged (and the time it went
+        late, ``now``, kept), and a vehicle once late is named in the summary."""
         late = s.round_trip is not None and s.round_trip > self.gcs.max_round_trip
         task = self.tasks[s.sysid]
         if late != task.late:
             task.late = late
             if late:
+                task.late_since = now
                 self.late.add(s.name)
                 log.warning("%s (%d) is late: TIMESYNC round trip %.2f s", s.name, s.sysid,
                             s.round_trip)  # fmt: skip
@@ -619,27 +515,29 @@ class Manager:
         vel = np.zeros((m, 3))
         age = np.zeros(m)
         fresh = np.zeros(m, dtype=bool)
-        coasting = np.zeros(m, dtype=bool)  # stale for at most gcs.follower_coast
+        coasting = np.zeros(m, dtype=bool)  # unseen for at most gcs.follower_coast
         unseen = np.zeros(m, dtype=bool)  # stale or late: reckoned (_reckon)
         flags = self._dialect_flags()
         guided = flags.guided
+        follower_coast = self.gcs.follower_coast
         for i, (f, sysid) in enumerate(zip(followers, self._follower_ids, strict=True)):
             task = self.tasks[sysid]
             ok = f.fresh(now, self.gcs.stale_timeout)
             if ok != (not task.stale):
                 task.stale = not ok
                 log.info("%s (%d) %s", f.name, sysid, "is stale" if task.stale else "rejoined")
-            late = self._late(f)
-            in_hand = (
-                not late and task.step == Step.READY and f.armed
-                and f.custom_mode == guided[i]
+            late = self._late(f, now)
+            flown = (
+                task.step == Step.READY and f.armed and f.custom_mode == guided[i]
                 and sysid not in self.held and sysid not in self.operator_landed
             )  # fmt: skip
-            fresh[i] = ok and in_hand
+            fresh[i] = ok and flown and not late
             unseen[i] = not ok or late
+            # unseen for at most follower_coast: since it went stale, or was found late
             coasting[i] = (
-                not ok and in_hand and f.sample_at is not None and f.origin_offset is not None
-                and now - f.sample_at <= self.gcs.stale_timeout + self.gcs.follower_coast
+                unseen[i] and flown and f.sample_at is not None and f.origin_offset is not None
+                and (ok or now - f.sample_at <= self.gcs.stale_timeout + follower_coast)
+                and (not late or now - task.late_since <= follower_coast)
             )  # fmt: skip
         # every placed sample at once (common_pos, _age): a row per follower cost more
         placed = [

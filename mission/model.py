@@ -230,8 +230,9 @@ class Gcs:
     #: (``LOST_AFTER`` out of hand, gcs/manager.py).
     follower_coast: float = 3.0
     #: A vehicle whose answer to the GCS's TIMESYNC (asked every second) comes back later
-    #: than this is late, and with it its telemetry: the GCS holds it (a late leader:
-    #: every follower) until an answer is on time again, s. The default is a way back
+    #: than this is late, and with it its telemetry: until an answer is on time again a
+    #: late follower is flown as a stale one (its slot's motion for ``follower_coast``,
+    #: then held) and a late leader holds every follower, s. The default is a way back
     #: of about ``stale_timeout``.
     max_round_trip: float = 1.0
     #: Give up waiting for mission vehicles after this long, s (0: wait forever).

@@ -11,6 +11,7 @@ restarted (test_manager, test_real_stacks), a follower's reboot (test_manager).
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from dataclasses import replace
@@ -147,15 +148,43 @@ def test_a_fleet_whose_telemetry_comes_seconds_late_is_held_not_flown_on_it(tmp_
     assert f["min_separation"]["distance"] >= 0.5, f["min_separation"]
 
 
-def test_a_follower_whose_telemetry_comes_late_is_held_and_the_others_fly_on(tmp_path):
+def _setpoint_speeds(tlog: Path, target: int) -> list[tuple[float, float]]:
+    """(s since the GCS's first SET_POSITION_TARGET_LOCAL_NED, horizontal speed asked,
+    m/s) of every such setpoint the GCS sent ``target``, from its tlog (whose times are
+    the GCS's flight clock)."""
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(tlog), dialect="ardupilotmega")
+    out, start = [], None
+    while (m := log.recv_match(type="SET_POSITION_TARGET_LOCAL_NED")) is not None:
+        if m.get_srcSystem() != 255:
+            continue
+        start = m._timestamp if start is None else start
+        if m.target_system == target:
+            out.append((m._timestamp - start, math.hypot(m.vx, m.vy)))
+    return out
+
+
+def test_a_follower_whose_telemetry_comes_late_is_coasted_then_held_and_the_others_fly_on(
+    tmp_path,
+):
     """Follower 1's datagrams held up 1.5 flight s from 8 s to 16 s into the formation:
-    it alone is late and held (the others keep their slots within 0.1 m RMS meanwhile),
-    and it is flown again once its answers are on time; nobody comes within 0.5 m."""
+    it alone is late, flown on its slot's motion for gcs.follower_coast (3 s) from when
+    it is found late, as a stale one, then held (the others keep their slots within
+    0.1 m RMS meanwhile), and it is flown again once its answers are on time; nobody
+    comes within 0.5 m."""
 
     def queue(relay, t0):
         later(8.0 / SPEEDUP, lambda: relay.hold_up(2, 1.5 / SPEEDUP, 8.0 / SPEEDUP))
 
     summary, f, log, _ = fly_through({}, tmp_path, during=queue)
+    speeds = _setpoint_speeds(tmp_path / "gcs.tlog", 2)
+    # found late 1.5-2.5 s after its datagrams are held up (the next TIMESYNC's answer),
+    # flown on for 3 s more (held at once, it was told zero from about 10.5 s), then held
+    # while still late
+    held_from = min(t for t, v in speeds if t >= 8.0 and v < 0.05)
+    assert 12.0 <= held_from < 16.0, held_from
+    assert all(v > 0.5 for t, v in speeds if 8.0 <= t < held_from)  # its slot's motion
     assert summary["late"] == ["follower1"], log[-3000:]
     assert "follower1 (2) is late: TIMESYNC round trip" in log
     assert "follower1 (2) is on time again" in log

@@ -13,7 +13,8 @@ import yaml
 
 from flights.run import fly_offline
 from gcs import autopilots as ap
-from gcs.manager import BROADCAST, COMMAND_WINDOW, STATUS_ROWS, Commands, Manager
+from gcs.commands import COMMAND_WINDOW, Commands
+from gcs.manager import BROADCAST, STATUS_ROWS, Manager
 from mission.loader import load_mission
 from mission.wire import decode_plain, mavlink
 
