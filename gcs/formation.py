@@ -51,10 +51,10 @@ slot (forward, right) of follower i (DESIGN.md, "The formation law"):
    slot, which a vehicle whose velocity lags its command (ArduCopter's 0.9 s
    rise) needs not to overshoot its slot as it arrives; ``error`` is always
    against the slot now;
-8. a follower whose telemetry only just stopped (``Followers.coasting``) is given
-   its slot's motion alone, dp_i*/dt (and its acceleration), no correction and no
-   integration, rather than zero: one stopping in a moving formation would put
-   itself in the way of those behind it.
+8. a follower only just unseen (its telemetry stopped or came late;
+   ``Followers.coasting``) is given its slot's motion alone, dp_i*/dt (and its
+   acceleration), no correction and no integration, rather than zero: one
+   stopping in a moving formation would put itself in the way of those behind it.
 
 ψ̇_L is the filtered rate of change of the measured course, ψ̈ the filtered
 rate of change of ψ̇, a_L the filtered derivative of the leader's velocity
@@ -125,8 +125,8 @@ class Followers:
 
     ``fresh`` (M,) says which followers have current telemetry; the others
     get no command and their integrators reset when they come back, but for those
-    ``coasting`` (M,; default none): their telemetry only just stopped, and they are
-    given their slot's own motion (the leader's velocity and turn fed forward, no
+    ``coasting`` (M,; default none): only just unseen (telemetry stopped or late), they
+    are given their slot's own motion (the leader's velocity and turn fed forward, no
     correction), so that a follower stopping in a moving formation does not put
     itself in the way of the others.
     """

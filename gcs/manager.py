@@ -233,6 +233,9 @@ class _Task:
     stale: bool = False
     late: bool = False  # its last TIMESYNC round trip over gcs.max_round_trip
     late_since: float = 0.0  # when it was found late, GCS s
+    #: Since when the formation cycle has not seen it (stale or late), GCS s: None while
+    #: it is seen, -inf until it is first seen in the formation (it never coasts then).
+    unseen_since: float | None = -math.inf
     origin_next: float = 0.0  # next GPS_GLOBAL_ORIGIN / HOME_POSITION request
     param_tries: int = 0  # PARAM_SETs of the setpoint-loss action sent so far
     reboots: int = 0  # the vehicle's reboots (fleet.py) this task knows of
@@ -519,10 +522,10 @@ class Manager:
         unseen = np.zeros(m, dtype=bool)  # stale or late: reckoned (_reckon)
         flags = self._dialect_flags()
         guided = flags.guided
-        follower_coast = self.gcs.follower_coast
+        follower_coast, stale = self.gcs.follower_coast, self.gcs.stale_timeout
         for i, (f, sysid) in enumerate(zip(followers, self._follower_ids, strict=True)):
             task = self.tasks[sysid]
-            ok = f.fresh(now, self.gcs.stale_timeout)
+            ok = f.fresh(now, stale)
             if ok != (not task.stale):
                 task.stale = not ok
                 log.info("%s (%d) %s", f.name, sysid, "is stale" if task.stale else "rejoined")
@@ -533,11 +536,15 @@ class Manager:
             )  # fmt: skip
             fresh[i] = ok and flown and not late
             unseen[i] = not ok or late
-            # unseen for at most follower_coast: since it went stale, or was found late
+            if not unseen[i]:
+                task.unseen_since = None
+            elif task.unseen_since is None:  # unseen from when it went stale or was found late
+                stale_at = now if ok or f.sample_at is None else f.sample_at + stale
+                task.unseen_since = min(stale_at, task.late_since if late else now)
+            # its slot's motion for less than follower_coast of the time it has been unseen
             coasting[i] = (
                 unseen[i] and flown and f.sample_at is not None and f.origin_offset is not None
-                and (ok or now - f.sample_at <= self.gcs.stale_timeout + follower_coast)
-                and (not late or now - task.late_since <= follower_coast)
+                and now - task.unseen_since < follower_coast
             )  # fmt: skip
         # every placed sample at once (common_pos, _age): a row per follower cost more
         placed = [

@@ -223,10 +223,10 @@ class Gcs:
     #: script): the followers fly on its scripted motion for up to this long after its
     #: last sample, then hold, s (0: hold as soon as it is stale).
     leader_coast: float = 3.0
-    #: A follower gone stale (its telemetry lost) flies on with its slot's motion (the
-    #: leader's velocity and turn, no correction) for up to this long once stale, then
-    #: holds, s (0: hold as soon as it is stale): one stopping in a moving formation is
-    #: in the way of those behind it. The default holds it as it is named lost
+    #: A follower gone unseen (its telemetry lost, or found late: ``max_round_trip``)
+    #: flies on with its slot's motion (the leader's velocity and turn, no correction)
+    #: for up to this long from then, then holds, s (0: hold at once): one stopping in a
+    #: moving formation is in the way of those behind it. The default holds it as it is named lost
     #: (``LOST_AFTER`` out of hand, gcs/manager.py).
     follower_coast: float = 3.0
     #: A vehicle whose answer to the GCS's TIMESYNC (asked every second) comes back later

@@ -168,12 +168,13 @@ def test_followers_falling_silent_in_a_dense_moving_block_are_not_run_into(
     while stale (``gcs.follower_coast``, 3 s) and is reckoned on what it is sent, so
     nobody is run into, by the simulator's own positions: every two vehicles stay 1.2 m
     apart with silences of 0.8 s (held at once instead, a follower stopping in the block
-    was run into by the one behind it: 0.35 m), 0.8 m with silences of 2-3 s (0.90-1.30 m
-    over six seeds; held after 1 s of coasting, 0.08-0.64 m)."""
+    was run into by the one behind it: 0.35 m), 0.8 m with silences of 2-3 s, another follower
+    each time, while the formation flies (0.88-1.87 m over six seeds; held after 1 s of
+    coasting, 0.26-0.70 m)."""
     mission = block(33)
     rng = random.Random(1)
     silent: dict[int, float] = {}  # sysid: until (simulation time)
-    seen = {"next": 0.0, "closest": math.inf}
+    seen = {"next": 0.0, "closest": math.inf, "silences": 0}
 
     def keep(t, sysid, frame):
         return t >= silent.get(sysid, -math.inf)
@@ -182,14 +183,17 @@ def test_followers_falling_silent_in_a_dense_moving_block_are_not_run_into(
         start = station.manager.formation_start
         if start is None or sim.t < start + 0.5:
             return
-        if sim.t >= start + 2.0 and sim.t >= seen["next"]:
+        flying = start + 2.0 <= sim.t <= start + station.manager.profile.duration
+        if flying and sim.t >= seen["next"]:  # another follower, not one silent now
             seen["next"] = sim.t + every
-            silent[rng.randrange(2, mission_size + 1)] = sim.t + rng.uniform(*silent_for)
+            heard = [s for s in range(2, mission_size + 1) if sim.t >= silent.get(s, 0.0)]
+            silent[rng.choice(heard)] = sim.t + rng.uniform(*silent_for)
+            seen["silences"] += 1
         d, _ = cKDTree(sim.vehicles.pos[:, :2]).query(sim.vehicles.pos[:, :2], k=2)
         seen["closest"] = min(seen["closest"], float(d[:, 1].min()))
 
     mission_size = len(mission.vehicles)
     result = fly_offline(mission, on_frame=on_frame, keep=keep)
     assert result.summary["phase"] == "done" and result.summary["lost"] == []
-    assert len(silent) >= 20  # followers that fell silent
+    assert seen["silences"] >= 20, seen
     assert seen["closest"] >= apart, seen
