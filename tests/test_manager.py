@@ -17,6 +17,7 @@ from conftest import assert_paper_figures
 from flights.run import fly_offline
 from gcs.__main__ import exit_status
 from gcs.autopilots import IGNORE_POS
+from gcs.manager import Manager
 from mission.loader import load_mission
 from mission.model import Segment
 from mission.wire import FrameDecoder, mavlink
@@ -464,6 +465,38 @@ def test_follower_drop_out_is_reported_coasted_held_and_rejoins(flavour, coast, 
         assert np.allclose(row["setpoint_vel"][1], 0.0)  # held while unseen
     assert not np.allclose(rec.at(gap[1] + 0.5)["setpoint_vel"][1], 0.0)  # commanded again
     assert rec.at(gap[1] + 8.0)["errors"][0] < 0.3
+
+
+@pytest.mark.parametrize(
+    ("silent", "held_from"), [(None, 11.0), ((8.0, 9.0), 11.5)], ids=["late", "stale_then_late"]
+)
+def test_a_late_follower_coasts_from_when_it_was_last_seen(monkeypatch, silent, held_from):
+    """Follower 1 is late (its TIMESYNC answers taken to come back 5 s late) from 8 s to
+    14 s into the formation: it flies its slot's motion (the leader's 1.5 m/s) for
+    gcs.follower_coast (3 s) from when it was last seen, then is held while still late.
+    Found late at 8 s it is held from 11 s; stale from 8.5 s (its telemetry lost from
+    8 s to 9 s) and then found late, from 11.5 s: it coasts once, not again from 9 s."""
+    rec = Recorder()
+    late_at = 9.0 if silent else 8.0
+    late = Manager._late
+
+    def late_then(self, s, now):
+        if s.sysid == 2 and late_at <= self._t_rel(now) < 14.0:
+            s.round_trip = 5.0  # until the next answer, which is on time
+        return late(self, s, now)
+
+    monkeypatch.setattr(Manager, "_late", late_then)
+
+    def keep(t, sysid, frame):
+        t_rel = rec.rows[-1]["t_rel"] if rec.rows else None
+        return not (silent and sysid == 2 and t_rel is not None and silent[0] <= t_rel < silent[1])
+
+    fly_offline(short(seconds=25.0), on_frame=rec, keep=keep)
+    for row in rec.between(8.1, held_from - 0.1):
+        np.testing.assert_allclose(row["setpoint_vel"][1], [1.5, 0.0, 0.0], atol=0.05)
+    for row in rec.between(held_from + 0.1, 14.0):
+        assert np.allclose(row["setpoint_vel"][1], 0.0), row["t_rel"]  # held while late
+    assert not np.allclose(rec.at(15.5)["setpoint_vel"][1], 0.0)  # on time: flown again
 
 
 def test_a_vehicle_out_of_hand_for_3_s_is_lost_and_the_gcs_fails():
