@@ -46,10 +46,10 @@ followers hold (zero velocity) until it is back, when the law restarts; the
 law restarts too when the leader's time goes back (a reboot); a cycle that
 fails holds the followers; a setpoint is re-sent between slow leader samples
 for at most ``gcs.stale_timeout``, never later; a stale or late follower is
-flown on its slot's motion for ``gcs.follower_coast`` (since it went stale, or
-was found late), then held, reckoned on what it is sent meanwhile, reported, and its integrator
-reset when it rejoins; ``shutdown`` sends
-zero velocity and each autopilot's hold mode.
+flown on its slot's motion for ``gcs.follower_coast`` from when it was last
+seen, then held, reckoned on what it is sent meanwhile, reported, and its
+integrator reset when it rejoins; ``shutdown`` sends zero velocity and each
+autopilot's hold mode.
 
 Operator controls (``operate``; the web view and the console): ``hold`` pauses
 the formation the failsafes' way (zero velocity to every vehicle the GCS flies;
