@@ -179,11 +179,12 @@ def test_a_follower_whose_telemetry_comes_late_is_coasted_then_held_and_the_othe
 
     summary, f, log, _ = fly_through({}, tmp_path, during=queue)
     speeds = _setpoint_speeds(tmp_path / "gcs.tlog", 2)
-    # found late 1.5-2.5 s after its datagrams are held up (the next TIMESYNC's answer),
-    # flown on for 3 s more (held at once, it was told zero from about 10.5 s), then held
-    # while still late
+    # stale from about 8.5 s, or seen again on its late samples, then found late 1.5-2.5 s
+    # after its datagrams are held up (the next TIMESYNC's answer): flown on for 3 s from
+    # when it was last seen (held from 11.5 s or later; held at once when found late, as
+    # before, from 9.5-10.5 s), then held while still late
     held_from = min(t for t, v in speeds if t >= 8.0 and v < 0.05)
-    assert 12.0 <= held_from < 16.0, held_from
+    assert 11.0 <= held_from < 16.0, held_from
     assert all(v > 0.5 for t, v in speeds if 8.0 <= t < held_from)  # its slot's motion
     assert summary["late"] == ["follower1"], log[-3000:]
     assert "follower1 (2) is late: TIMESYNC round trip" in log
