@@ -166,7 +166,7 @@ def filter_commands(
     # crossing passed unseen between two of them)
     travel = np.minimum(my_time, h) * np.hypot(mine[:, 0], mine[:, 1])
     travel += np.minimum(their_time, h) * np.hypot(theirs[:, 0], theirs[:, 1])
-    near = np.flatnonzero(~np.tile(judged, 2) & (np.tile(dist, 2) - travel < d_s))
+    near = np.flatnonzero((dist - travel.reshape(2, -1) < d_s) & ~judged)  # rows [now; then]
     closes = np.zeros(2 * len(a), dtype=bool)
     closes[near] = (
         _closest_exact(
@@ -174,7 +174,7 @@ def filter_commands(
         )
         < d_s
     )
-    judged |= closes[: len(a)] | closes[len(a) :]
+    judged |= closes.reshape(2, -1).any(axis=0)
     ks, js, dist_k, rel_k = _each_way(judged, a, b, ka, kb, dist, rel, len(pos))
     stuck = np.zeros(m, dtype=bool)
     stuck_on: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # the others, their normals

@@ -22,9 +22,11 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import numpy as np
 import pytest
 from pace import SLOWNESS, live, stretch
 
+from gcs.replay import read_tlog
 from mission.model import DEFAULT_REFERENCE
 from mission.wire import FrameDecoder, FrameEncoder, Message, mavlink
 from vehicle_sim.autopilot import Options
@@ -365,3 +367,14 @@ def assert_paper_figures(f: dict) -> None:
     inner = [turn["follower3"], turn["follower4"]]  # slots right > 0
     assert min(outer) > turn["leader"] > max(inner)
     assert turn["follower2"] > turn["follower1"] and turn["follower4"] < turn["follower3"]
+
+
+def setpoints(path, src=255):
+    """SET_POSITION_TARGET_LOCAL_NED a tlog holds from ``src``: {target: [(usec, vx, vy, vz)]}."""
+    decoder = FrameDecoder()
+    out = {}
+    for rec in read_tlog(path):
+        for msg, _ in decoder.feed(rec.frame):
+            if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and msg.get_srcSystem() == src:
+                out.setdefault(msg.target_system, []).append((rec.usec, msg.vx, msg.vy, msg.vz))
+    return {k: np.array(v) for k, v in out.items()}

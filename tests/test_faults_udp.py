@@ -17,7 +17,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from conftest import GcsProcess, start_sim
+from conftest import GcsProcess, setpoints, start_sim
 from impairment import Impairment, Relay
 from pace import live, stretch
 
@@ -152,17 +152,9 @@ def _setpoint_speeds(tlog: Path, target: int) -> list[tuple[float, float]]:
     """(s since the GCS's first SET_POSITION_TARGET_LOCAL_NED, horizontal speed asked,
     m/s) of every such setpoint the GCS sent ``target``, from its tlog (whose times are
     the GCS's flight clock)."""
-    from pymavlink import mavutil
-
-    log = mavutil.mavlink_connection(str(tlog), dialect="ardupilotmega")
-    out, start = [], None
-    while (m := log.recv_match(type="SET_POSITION_TARGET_LOCAL_NED")) is not None:
-        if m.get_srcSystem() != 255:
-            continue
-        start = m._timestamp if start is None else start
-        if m.target_system == target:
-            out.append((m._timestamp - start, math.hypot(m.vx, m.vy)))
-    return out
+    sent = setpoints(tlog)
+    start = min(rows[0, 0] for rows in sent.values())
+    return [((usec - start) / 1e6, math.hypot(vx, vy)) for usec, vx, vy, _ in sent[target]]
 
 
 def test_a_follower_whose_telemetry_comes_late_is_coasted_then_held_and_the_others_fly_on(

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SHARED_TLOGS, needs_tlogs
+from conftest import SHARED_TLOGS, needs_tlogs, setpoints
 from pace import live
 from pymavlink import mavutil
 
@@ -30,17 +30,6 @@ SHORT_MISSION = load_mission(SHORT_YAML)
 PAPER = load_mission(ROOT / "mission" / "paper_table3.yaml")
 TLOGS = SHARED_TLOGS or Path("/nonexistent")
 PUBLIC = sorted(TLOGS.glob("*.tlog")) or [pytest.param(None, marks=needs_tlogs)]
-
-
-def setpoints(path, src=255):
-    """SET_POSITION_TARGET_LOCAL_NED a tlog holds from ``src``: {target: [(usec, vx, vy, vz)]}."""
-    decoder = FrameDecoder()
-    out = {}
-    for rec in read_tlog(path):
-        for msg, _ in decoder.feed(rec.frame):
-            if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and msg.get_srcSystem() == src:
-                out.setdefault(msg.target_system, []).append((rec.usec, msg.vx, msg.vy, msg.vz))
-    return {k: np.array(v) for k, v in out.items()}
 
 
 # ---- offline replay ---------------------------------------------------------------------
