@@ -14,7 +14,9 @@ samples both processes' CPU time and RSS from /proc every second. Printed per N:
   leader's position received to every follower's setpoint encoded: summary ``cycle``);
 * each process's CPU in fractions of a core over the run, and its RSS at the start of the
   formation and at the end;
-* how far the simulator ran behind real time (its own histogram of frame lateness).
+* how far the simulator ran behind real time (its own histogram of frame lateness, at
+  most 0.1 s), and the wall time it let go beyond that (it then runs slow, as SITL does);
+* how many times a follower went stale in the GCS's eyes.
 
 The baseline is the first N (5 by default) in the same run: the GCS's CPU per vehicle
 against it shows what grows faster than the fleet. Run::
@@ -179,7 +181,8 @@ def fly(
         sim_log.close()
     summary = json.loads(summary_path.read_text())
     lag = re.search(
-        r"p99 (\d+) ms, max (\d+) ms", Path(sim_log.name).read_text()
+        r"p99 (\d+) ms, max (\d+) ms over \d+ frames, slipped ([\d.]+) s",
+        Path(sim_log.name).read_text(),
     )  # the simulator's last line
     f = summary["formation"]
     start = formation_at[0] if formation_at else 0.0
@@ -197,6 +200,8 @@ def fly(
         "gcs_rss": (procs["gcs"].rss_at(start), procs["gcs"].rss[-1]),
         "sim_rss": (procs["sim"].rss_at(start), procs["sim"].rss[-1]),
         "sim_lag": (int(lag.group(1)), int(lag.group(2))) if lag else None,
+        "sim_slipped": float(lag.group(3)) if lag else None,
+        "stale": Path(gcs_log.name).read_text().count(" is stale"),
         "flight_s": f.get("duration"),
     }
 
@@ -234,7 +239,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{'N':>4} {'bring-up':>9} {'to form':>8} {'flown':>6} {'lost':>4} {'peak m':>6} "
         f"{'closest m':>9} "
         f"{'cycle p50/p99/max ms':>21} {'GCS core':>8} {'/veh x':>6} {'sim core':>8} "
-        f"{'GCS RSS MB':>11} {'sim RSS MB':>11} {'sim late p99/max ms':>19}"
+        f"{'GCS RSS MB':>11} {'sim RSS MB':>11} {'sim late p99/max ms':>19} "
+        f"{'slipped s':>9} {'stale':>5}"
     )
     base = None
     for n in counts:
@@ -251,7 +257,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{'yes' if r['phase'] == 'done' else r['phase']:>6} {r['lost']:>4} "
             f"{_fmt(r['peak_kept'], '.2f'):>6} {_fmt(r['closest'], '.2f'):>9} {cycle:>21} "
             f"{r['gcs_cores']:>8.2f} {per_vehicle / base:>6.2f} {r['sim_cores']:>8.2f} "
-            f"{g0:>5.0f}->{g1:<5.0f} {s0:>5.0f}->{s1:<5.0f} {lag:>19}",
+            f"{g0:>5.0f}->{g1:<5.0f} {s0:>5.0f}->{s1:<5.0f} {lag:>19} "
+            f"{_fmt(r['sim_slipped'], '.2f'):>9} {r['stale']:>5}",
             flush=True,
         )
     return 0

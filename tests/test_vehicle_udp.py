@@ -7,11 +7,13 @@ simulator runs at ``--speedup``); wall-clock timeouts are only guards.
 
 from __future__ import annotations
 
+import asyncio
 import os
 import random
 import signal
 import socket
 import subprocess
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -22,11 +24,13 @@ from conftest import GCS_COMPID, GCS_SYSID, NAN, PYTHON, ROOT, SimProcess, start
 from pace import live, stretch
 
 from mission import geo
+from mission.connection import Connection
 from mission.geo import Geodetic
 from mission.loader import load_mission
 from mission.model import DEFAULT_REFERENCE
 from mission.wire import FrameDecoder, FrameEncoder, Message, mavlink
 from vehicle_sim.__main__ import parser
+from vehicle_sim.simulator import MAX_CATCH_UP, Simulator, VehicleSpec
 
 M = mavlink
 Addr = tuple[str, int]
@@ -346,3 +350,42 @@ def test_scripts_sim_is_the_same_command_line():
     assert "-m vehicle_sim" in text and '"$@"' in text
     assert os.access(ROOT / "scripts" / "sim", os.X_OK)
     assert Path(ROOT / "scripts" / "_bootstrap.sh").exists()
+
+
+# ---- the clock ----------------------------------------------------------------------------------
+def test_a_starved_simulator_lets_the_lost_time_go_as_sitl_does(gcs):
+    """A live simulator held up for 0.5 s (a machine with no CPU to give) catches up at most
+    MAX_CATCH_UP (0.1 s, as ArduPilot's SITL keeps at most 0.1 s of sleep debt) and runs on
+    from there, slower than real time: no burst of old frames races out to its ground
+    station, and its clock (time_boot_ms) stays behind the wall clock by the time let go."""
+    spec = VehicleSpec(
+        1, (0.0, 0.0, 0.0), connection=Connection("udpout", host="127.0.0.1", port=gcs.port)
+    )
+    sim = Simulator([spec], DEFAULT_REFERENCE)
+    step_frame = sim.step_frame
+
+    def held_up_once() -> list[tuple[int, bytes]]:
+        if sim._frames == 100:  # 1 s in
+            time.sleep(0.5)
+        return step_frame()
+
+    sim.step_frame = held_up_once
+    flying = threading.Thread(target=asyncio.run, args=(sim.run(duration=2.5),))
+    flying.start()
+    t0 = time.monotonic()
+    _, addr = gcs.wait_for(is_("HEARTBEAT"), timeout=stretch(3.0))
+    gcs.command(addr, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 30, 20_000)  # ATTITUDE at 50 Hz
+    lags = []  # (wall s, wall s minus the vehicle's time_boot_ms)
+    for msg, _ in gcs.receive(stretch(6.0)):
+        if msg.get_type() == "ATTITUDE":
+            now = time.monotonic() - t0
+            lags.append((now, now - msg.time_boot_ms / 1000.0))
+        if not flying.is_alive():
+            break
+    flying.join(stretch(5.0))
+    assert sim.lag.max <= MAX_CATCH_UP + 1e-9
+    assert sim.lag.slipped == pytest.approx(0.4, abs=0.1)
+    lag = np.array(lags)
+    before = np.min(lag[(lag[:, 0] > 0.2) & (lag[:, 0] < 0.9), 1])
+    after = np.min(lag[lag[:, 0] > 2.0, 1])
+    assert after - before == pytest.approx(sim.lag.slipped, abs=0.05)

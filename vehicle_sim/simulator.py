@@ -11,7 +11,8 @@ loss each way.
 
 ``Simulator.advance_to`` and ``Simulator.deliver`` are all an in-process
 driver needs (the offline runner uses them). ``Simulator.run`` is the live
-driver: real UDP sockets and the wall clock times ``speedup``.
+driver: real UDP sockets and the wall clock times ``speedup``; starved of CPU it
+catches up at most ``MAX_CATCH_UP`` and then runs slow, as a SITL instance does.
 """
 
 from __future__ import annotations
@@ -34,6 +35,12 @@ from vehicle_sim.environment import LinkImpairment, TelemetryNoise, atmosphere
 from vehicle_sim.vehicles import Vehicles
 
 FRAME_DT = 0.01  # s of simulation time per frame
+#: How far behind the wall clock a live simulator catches up, wall s: beyond it the time
+#: lost is let go and the simulation runs on from there, slower than asked. ArduPilot's
+#: SITL does the same (Aircraft::sync_frame_time keeps at most 0.1 s of sleep debt): a
+#: stack starved of CPU runs slow, it does not race through seconds of flight in a burst
+#: that would reach its ground station as a bunch of stale-looking samples.
+MAX_CATCH_UP = 0.1
 
 
 @dataclass(frozen=True)
@@ -55,16 +62,18 @@ class VehicleSpec:
 
 
 class LagMeter(Histogram):
-    """How late each live frame ran, wall seconds after its due time (1 ms bins to 10 s)."""
+    """How late each live frame ran, wall seconds after its due time (1 ms bins to 10 s;
+    at most MAX_CATCH_UP), and the wall time let go beyond that (``slipped``, s)."""
 
     def __init__(self) -> None:
         super().__init__(0.001, 10_000)
+        self.slipped = 0.0
 
     def describe(self) -> str:
         return (
             f"behind real time p50 {self.quantile(0.5) * 1e3:.0f} ms, "
             f"p99 {self.quantile(0.99) * 1e3:.0f} ms, max {self.max * 1e3:.0f} ms "
-            f"over {self.count} frames"
+            f"over {self.count} frames, slipped {self.slipped:.2f} s"
         )
 
 
@@ -210,7 +219,9 @@ class Simulator:
         duration: float | None = None,
         on_open: Callable[[list[VehicleSocket]], None] | None = None,
     ) -> None:
-        """Fly live over UDP at ``speedup`` x real time until ``stop`` is set or ``duration`` s.
+        """Fly live over UDP at ``speedup`` x real time until ``stop`` is set or ``duration`` s
+        of simulation time (behind by more than MAX_CATCH_UP, it lets the rest go: the time
+        let go is ``lag.slipped``).
 
         ``on_open`` is called with the vehicles' sockets (in ``specs`` order)
         once they are all bound, e.g. to report the ports a ``udpin`` on port 0
@@ -243,7 +254,12 @@ class Simulator:
                 if due <= now + 1e-9:
                     # one frame at a time, the sockets read between frames: a simulator
                     # behind real time still hears its ground station
-                    self.lag.add(wall - due / speedup)
+                    behind = wall - due / speedup
+                    if behind > MAX_CATCH_UP:  # let the rest go, as SITL does
+                        wall0 += behind - MAX_CATCH_UP
+                        self.lag.slipped += behind - MAX_CATCH_UP
+                        behind = MAX_CATCH_UP
+                    self.lag.add(behind)
                     by_socket: dict[int, list[bytes]] = {}
                     for i, frame in self.step_frame():
                         by_socket.setdefault(i, []).append(frame)
