@@ -16,7 +16,8 @@ samples both processes' CPU time and RSS from /proc every second. Printed per N:
   formation and at the end;
 * how far the simulator ran behind real time (its own histogram of frame lateness, at
   most 0.1 s), and the wall time it let go beyond that (it then runs slow, as SITL does);
-* how many times a follower went stale in the GCS's eyes.
+* how many times a follower went stale in the GCS's eyes, and how many datagrams the
+  operating system dropped unread at the GCS's socket (its receive buffer full).
 
 The baseline is the first N (5 by default) in the same run: the GCS's CPU per vehicle
 against it shows what grows faster than the fleet. Run::
@@ -202,6 +203,7 @@ def fly(
         "sim_lag": (int(lag.group(1)), int(lag.group(2))) if lag else None,
         "sim_slipped": float(lag.group(3)) if lag else None,
         "stale": Path(gcs_log.name).read_text().count(" is stale"),
+        "os_dropped": sum(c.get("os_dropped", 0) for c in summary.get("links", {}).values()),
         "flight_s": f.get("duration"),
     }
 
@@ -240,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{'closest m':>9} "
         f"{'cycle p50/p99/max ms':>21} {'GCS core':>8} {'/veh x':>6} {'sim core':>8} "
         f"{'GCS RSS MB':>11} {'sim RSS MB':>11} {'sim late p99/max ms':>19} "
-        f"{'slipped s':>9} {'stale':>5}"
+        f"{'slipped s':>9} {'stale':>5} {'OS dropped':>10}"
     )
     base = None
     for n in counts:
@@ -258,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{_fmt(r['peak_kept'], '.2f'):>6} {_fmt(r['closest'], '.2f'):>9} {cycle:>21} "
             f"{r['gcs_cores']:>8.2f} {per_vehicle / base:>6.2f} {r['sim_cores']:>8.2f} "
             f"{g0:>5.0f}->{g1:<5.0f} {s0:>5.0f}->{s1:<5.0f} {lag:>19} "
-            f"{_fmt(r['sim_slipped'], '.2f'):>9} {r['stale']:>5}",
+            f"{_fmt(r['sim_slipped'], '.2f'):>9} {r['stale']:>5} {r['os_dropped']:>10}",
             flush=True,
         )
     return 0

@@ -12,11 +12,12 @@ import logging
 from collections import deque
 from dataclasses import dataclass
 
-from mission.wire import Message, mavlink
+from mission.wire import Message, Packed, mavlink
 
 log = logging.getLogger("gcs.manager")
 
-Outgoing = tuple[int, Message]
+#: What the GCS sends: (target sysid, or 0 for every link, and the message or its packed form).
+Outgoing = tuple[int, Message | Packed]
 
 #: Seconds before an unacknowledged command is first sent again.
 COMMAND_RETRY = 1.0

@@ -51,8 +51,16 @@ CLOCK_DRIFT = 0.05
 #: a loaded machine's bursts (late, then caught up) do not read as drift.
 DRIFT_PERIOD = 5.0
 DRIFT_PERIODS = 4
-#: A sample is taken to be at most this much older than its arrival, s.
+#: A sample is taken to be at most this much older than its arrival, s ...
 MAX_LATE = 0.5
+#: ... and, once the vehicle answers the GCS's TIMESYNC, at most the longest of its last
+#: ROUND_TRIPS_KEPT round trips (the way back, which no sample beats), but no less than
+#: MIN_LATE (a loaded machine's scheduling, the samples of one frame read one by one).
+#: So a vehicle whose own clock falls behind (a lockstep SITL starved of CPU runs slow
+#: and lets the time go) answers at once and its samples stay current: they are its
+#: world's now, not a queue's backlog.
+ROUND_TRIPS_KEPT = 3
+MIN_LATE = 0.1
 #: The GCS's last TIMESYNC requests whose answers it takes (one a second: answers
 #: later than this many seconds are not matched, and leave the last round trip).
 TIMESYNCS_KEPT = 30
@@ -85,7 +93,7 @@ class VehicleState:
     #: GCS time minus vehicle time of its least delayed samples (their lower
     #: envelope, allowed to rise CLOCK_DRIFT s more than ``clock_drift`` per s of the
     #: vehicle's own time, so a bunch after a stall is placed where it was taken, and
-    #: never more than MAX_LATE below the newest sample's), s.
+    #: never more than ``max_late`` below the newest sample's), s.
     clock_offset: float | None = None
     #: How fast the vehicle's clock falls behind the GCS's, measured, s per s of the
     #: vehicle's time; from the least delay of the current DRIFT_PERIOD (since
@@ -129,6 +137,10 @@ class VehicleState:
     #: late as the way back, which the round trip bounds.
     round_trip: float | None = None
     round_trip_max: float = 0.0
+    #: Its last ROUND_TRIPS_KEPT round trips, s, and what they bound a sample's delay to
+    #: (MAX_LATE until one is answered), s.
+    round_trips: deque[float] = field(default_factory=lambda: deque(maxlen=ROUND_TRIPS_KEPT))
+    max_late: float = MAX_LATE
     #: The ts1 of the newest request answered (an older one's answer, overtaken, is old
     #: news), ns.
     answered: int = -1
@@ -278,7 +290,7 @@ class Fleet:
                     s.clock_drift = max((d1 - d0) / (t1 - t0), 0.0)
                 s.least_delay, s.least_since = lag, now
             rise = (CLOCK_DRIFT + s.clock_drift) * (boot - s.boot_time)
-            s.clock_offset = max(min(s.clock_offset + rise, lag), lag - MAX_LATE)
+            s.clock_offset = max(min(s.clock_offset + rise, lag), lag - s.max_late)
         pos = s.position_filter.update(boot, pos, vel)
         s.local_pos, s.local_vel, s.boot_time = pos, vel, boot
         s.position_at = now
@@ -304,6 +316,8 @@ class Fleet:
             s.answered = msg.ts1
             s.round_trip = now - msg.ts1 * 1e-9
             s.round_trip_max = max(s.round_trip_max, s.round_trip)
+            s.round_trips.append(s.round_trip)
+            s.max_late = min(MAX_LATE, max(MIN_LATE, max(s.round_trips)))
         return True
 
     def _attitude(self, s: VehicleState, msg: Message, now: float) -> bool:

@@ -47,6 +47,15 @@ CONNECT_TIMEOUT = 5.0
 #: Bytes a stream link (TCP, serial) may hold unsent; frames beyond are dropped
 #: and counted (a peer that stopped reading must not grow the GCS's memory).
 MAX_TX_BUFFER = 64 * 1024
+#: Bytes a UDP link asks the operating system to hold for it unread (Linux grants up to
+#: net.core.rmem_max). 254 vehicles send about 11 000 messages a second: Linux's default
+#: 208 KiB holds a few hundred datagrams (each costs a kernel buffer of about 1 KiB), and
+#: a GCS busy for a few tens of milliseconds lost whole rows of followers' positions.
+#: Not more: what the buffer holds comes late, and with 4 MiB (8 MiB as Linux counts it)
+#: an overloaded GCS read its vehicles over a second late and found every one late.
+RECEIVE_BUFFER = 1024 * 1024
+#: Where Linux lists its UDP sockets, with the datagrams each dropped unread (buffer full).
+PROC_UDP = ("/proc/net/udp", "/proc/net/udp6")
 
 
 @dataclass
@@ -60,6 +69,9 @@ class LinkStats:
     address_conflicts: int = 0  # packets from a second address for a pinned sysid
     tx_dropped: int = 0  # frames not sent because the peer is not draining its stream
     callback_errors: int = 0  # messages whose on_message callback raised
+    #: datagrams the operating system dropped before the GCS read them (its receive
+    #: buffer full: a GCS too busy to read; UDP on Linux, read from PROC_UDP)
+    os_dropped: int = 0
 
     def as_dict(self) -> dict[str, int]:
         d = self.rx.as_dict()
@@ -70,6 +82,7 @@ class LinkStats:
             address_conflicts=self.address_conflicts,
             tx_dropped=self.tx_dropped,
             callback_errors=self.callback_errors,
+            os_dropped=self.os_dropped,
         )
         return d
 
@@ -123,9 +136,29 @@ class Link:
                     "%s: on_message failed on %s from %d", self.name, msg.get_type(), sysid
                 )
 
+    def counters(self) -> dict[str, int]:
+        """The link's counters now (``stats``, JSON-ready)."""
+        return self.stats.as_dict()
+
     def _count_sent(self, frame: bytes) -> None:
         self.stats.sent += 1
         self.stats.sent_bytes += len(frame)
+
+
+def _os_drops(inode: int | None) -> int:
+    """Datagrams the operating system dropped unread on the UDP socket ``inode`` (0
+    where it does not say: not Linux, or the socket is gone)."""
+    if inode is None:
+        return 0
+    key = str(inode)
+    for path in PROC_UDP:
+        with contextlib.suppress(OSError), open(path) as table:
+            next(table)  # the header
+            for line in table:
+                cols = line.split()
+                if len(cols) > 12 and cols[9] == key:
+                    return int(cols[12])
+    return 0
 
 
 class _DatagramLink(Link, asyncio.DatagramProtocol):
@@ -145,6 +178,16 @@ class _DatagramLink(Link, asyncio.DatagramProtocol):
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport  # type: ignore[assignment]
+        sock = transport.get_extra_info("socket")
+        self._inode = None
+        if sock is not None:
+            with contextlib.suppress(OSError):  # a system that will not: its default
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
+            self._inode = os.fstat(sock.fileno()).st_ino
+
+    def counters(self) -> dict[str, int]:
+        self.stats.os_dropped = max(self.stats.os_dropped, _os_drops(self._inode))
+        return super().counters()
 
     def error_received(self, exc: Exception) -> None:
         pass  # ICMP errors from peers that went away: they show as staleness

@@ -72,7 +72,7 @@ import numpy as np
 
 from gcs import autopilots as ap
 from gcs import drag, formation, safety
-from gcs.commands import COMMAND_RETRY, Commands, result_name
+from gcs.commands import COMMAND_RETRY, Commands, Outgoing, result_name
 from gcs.fleet import Fleet, VehicleState
 from gcs.metrics import FlightMetrics
 from mission.model import Mission
@@ -80,8 +80,6 @@ from mission.profile import LeaderProfile
 from mission.wire import Message, Packed, mavlink
 
 log = logging.getLogger("gcs.manager")
-
-Outgoing = tuple[int, Message | Packed]
 
 #: Seconds between retries of mode/arm requests (commands: gcs/commands.py).
 MODE_RETRY = 1.5

@@ -21,10 +21,11 @@ from pathlib import Path
 from typing import TextIO
 
 from gcs.clock import WallClock
+from gcs.commands import Outgoing
 from gcs.console import Console
 from gcs.forward import Forwarder
 from gcs.link import Link, make_link
-from gcs.manager import BROADCAST, Manager, OperatorError, Outgoing, Phase
+from gcs.manager import BROADCAST, Manager, OperatorError, Phase
 from gcs.recorder import CycleCsv, Recorder
 from gcs.web import WebView
 from mission.model import Mission
@@ -203,7 +204,7 @@ async def run_live(
         await forwarder.open()
         if web is not None:
             view = WebView(
-                core, clock.now, lambda: {k.name: k.stats.as_dict() for k in opened},
+                core, clock.now, lambda: {k.name: k.counters() for k in opened},
                 *web, token=web_token, tiles=web_tiles,
             )  # fmt: skip
             try:
@@ -250,7 +251,7 @@ async def run_live(
         core.close()
     summary = core.manager.summary()
     summary["cycle"] = core.cycle_times.as_dict()
-    summary["links"] = {link.name: link.stats.as_dict() for link in opened}
+    summary["links"] = {link.name: link.counters() for link in opened}
     if signing is not None:
         summary["signing"] = {
             key: sum(getattr(link.stats.rx, key) for link in opened)
@@ -290,6 +291,7 @@ def format_summary(summary: dict) -> str:
             f"link {name}: {c['packets']} packets in, {c['sent']} out, dropped {c['dropped']} "
             f"(bad crc {c['bad_crc']}, unknown id {c['unknown_id']}, truncated {c['truncated']}, "
             f"rejected {c['rejected']}), garbage bytes {c['garbage_bytes']}"
+            + (f", {c['os_dropped']} datagrams dropped unread" if c.get("os_dropped") else "")
         )
     for name, c in summary.get("forward", {}).items():
         lines.append(

@@ -18,7 +18,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gcs.fleet import MAX_LATE, MAX_POSITION, MAX_SPEED, REBOOT_JUMP, Fleet, VehicleState
+from gcs.fleet import (
+    MAX_LATE,
+    MAX_POSITION,
+    MAX_SPEED,
+    MIN_LATE,
+    REBOOT_JUMP,
+    Fleet,
+    VehicleState,
+)
 from mission import geo
 from mission.geo import Geodetic
 from mission.loader import load_mission
@@ -535,6 +543,37 @@ def test_an_answer_to_the_gcss_timesync_gives_the_round_trip() -> None:
     assert s.round_trip == pytest.approx(0.01) and s.round_trip_max == pytest.approx(2.0)
     assert fleet.vehicles[3].round_trip is None  # each vehicle its own
     assert s.rejected == 0
+
+
+@pytest.mark.parametrize("answers", [True, False], ids=["answers_timesync", "silent"])
+def test_a_sample_is_taken_to_be_no_older_than_the_way_back(answers: bool) -> None:
+    """A vehicle whose own clock falls 0.4 s behind at once (a lockstep SITL held up, which
+    lets the time go and runs on from there) while it answers the GCS's TIMESYNC within
+    0.02 s: the link cannot have held its samples longer than the way back, so they are
+    current, placed at most MIN_LATE before they arrive. Without an answer the same
+    samples are taken to be 0.4 s old (MAX_LATE bounds them), as a queue's backlog is."""
+    fleet = Fleet(make_mission())
+    fleet.handle(wire(gps_origin(REF), 2), now=0.0)
+    state = fleet.vehicles[2]
+    for k in range(100):  # 5 s at 20 Hz, 10 ms in transit, answering each second
+        now = 10.01 + 0.05 * k
+        if answers and k % 20 == 0:
+            fleet.handle(timesync(1, fleet.timesync(now - 0.02)), now=now)
+        fleet.handle(wire(local_position(1000 + 50 * k, (0, 0, -3)), 2), now=now)
+    assert state.age(now) < 0.02
+    ages = []
+    for k in range(100, 120):  # its clock 0.4 s behind from here on
+        now = 10.41 + 0.05 * k
+        if answers and k % 20 == 0:
+            fleet.handle(timesync(1, fleet.timesync(now - 0.02)), now=now)
+        fleet.handle(wire(local_position(1000 + 50 * k, (0, 0, -3)), 2), now=now)
+        ages.append(state.age(now))
+    if answers:
+        assert state.max_late == pytest.approx(MIN_LATE)
+        assert max(ages) == pytest.approx(MIN_LATE, abs=1e-6)
+    else:
+        assert state.max_late == MAX_LATE
+        assert ages[0] == pytest.approx(0.4, abs=0.01)
 
 
 def test_reordered_and_duplicate_positions_are_ignored() -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import socket
 import tty
 from collections.abc import Awaitable, Callable
 
@@ -364,6 +365,37 @@ def test_udpin_bad_datagram_is_dropped_and_counted_on_its_link(kind: str) -> Non
         peer.close()
 
     run(body)
+
+
+@pytest.mark.skipif(not os.path.exists(link_mod.PROC_UDP[0]), reason="Linux's /proc/net/udp")
+def test_udpin_holds_a_burst_and_counts_what_the_os_dropped_unread() -> None:
+    """A UDP link asks the OS for a receive buffer of RECEIVE_BUFFER (as far as
+    net.core.rmem_max grants it); datagrams the OS drops because the GCS did not read
+    them in time (its buffer full) are counted on the link (``os_dropped``), read from
+    /proc/net/udp, instead of vanishing."""
+
+    async def body() -> None:
+        inbox = Inbox()
+        link = await open_udpin(inbox)
+        sock = link.transport.get_extra_info("socket")
+        with open("/proc/sys/net/core/rmem_max") as f:
+            granted = min(link_mod.RECEIVE_BUFFER, int(f.read()))
+        assert sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) >= granted
+        assert link.counters()["os_dropped"] == 0
+        # the event loop does not run while this sends: nothing is read, the buffer fills
+        raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        frame = heartbeat(8)
+        sent = 3 * link_mod.RECEIVE_BUFFER // 256
+        for _ in range(sent):
+            raw.sendto(frame, link.local_address)
+        raw.close()
+        dropped = link.counters()["os_dropped"]
+        assert 0 < dropped < sent
+        await until(lambda: inbox.count(8) == sent - dropped, "every datagram kept")
+        assert link.counters()["os_dropped"] == dropped
+        link.close()
+
+    run(body, timeout=30.0)
 
 
 def test_udpin_mavlink1_and_2_mixed_are_both_taken_and_v1_counted() -> None:
