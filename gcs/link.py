@@ -170,6 +170,7 @@ class _DatagramLink(Link, asyncio.DatagramProtocol):
         super().__init__(connection, on_message, signing)
         self._decoder = self._decoder_for(stream=False)
         self.transport: asyncio.DatagramTransport | None = None
+        self._inode: int | None = None  # its socket's, to find it in PROC_UDP
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -179,7 +180,6 @@ class _DatagramLink(Link, asyncio.DatagramProtocol):
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport  # type: ignore[assignment]
         sock = transport.get_extra_info("socket")
-        self._inode = None
         if sock is not None:
             with contextlib.suppress(OSError):  # a system that will not: its default
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
