@@ -53,14 +53,17 @@ DRIFT_PERIOD = 5.0
 DRIFT_PERIODS = 4
 #: A sample is taken to be at most this much older than its arrival, s ...
 MAX_LATE = 0.5
-#: ... and, once the vehicle answers the GCS's TIMESYNC, at most the longest of its last
-#: ROUND_TRIPS_KEPT round trips (the way back, which no sample beats), but no less than
-#: MIN_LATE (a loaded machine's scheduling, the samples of one frame read one by one).
-#: So a vehicle whose own clock falls behind (a lockstep SITL starved of CPU runs slow
-#: and lets the time go) answers at once and its samples stay current: they are its
-#: world's now, not a queue's backlog.
+#: ... and, once the vehicle answers the GCS's TIMESYNC, its samples have come that much
+#: later than the longest of its last ROUND_TRIPS_KEPT round trips (the way back, which
+#: no sample beats; at least MIN_LATE: a loaded machine's scheduling) for SLIP_CONFIRM s
+#: of GCS time on end, at most that: its own clock has fallen behind (a lockstep SITL
+#: starved of CPU runs slow and lets the time go), and its samples are its world's now,
+#: not a queue's backlog. A bunch held up and delivered at once (a stall the once-a-second
+#: TIMESYNC did not see) comes within milliseconds, its newest sample on time, and stays
+#: placed where it was taken.
 ROUND_TRIPS_KEPT = 3
 MIN_LATE = 0.1
+SLIP_CONFIRM = 0.25
 #: The GCS's last TIMESYNC requests whose answers it takes (one a second: answers
 #: later than this many seconds are not matched, and leave the last round trip).
 TIMESYNCS_KEPT = 30
@@ -93,7 +96,8 @@ class VehicleState:
     #: GCS time minus vehicle time of its least delayed samples (their lower
     #: envelope, allowed to rise CLOCK_DRIFT s more than ``clock_drift`` per s of the
     #: vehicle's own time, so a bunch after a stall is placed where it was taken, and
-    #: never more than ``max_late`` below the newest sample's), s.
+    #: never more than MAX_LATE below the newest sample's, or ``max_late`` once its
+    #: clock is seen to have fallen behind), s.
     clock_offset: float | None = None
     #: How fast the vehicle's clock falls behind the GCS's, measured, s per s of the
     #: vehicle's time; from the least delay of the current DRIFT_PERIOD (since
@@ -141,6 +145,8 @@ class VehicleState:
     #: (MAX_LATE until one is answered), s.
     round_trips: deque[float] = field(default_factory=lambda: deque(maxlen=ROUND_TRIPS_KEPT))
     max_late: float = MAX_LATE
+    #: Since when (GCS s) its samples have come later than ``max_late`` allows; None: not.
+    slipping_since: float | None = None
     #: The ts1 of the newest request answered (an older one's answer, overtaken, is old
     #: news), ns.
     answered: int = -1
@@ -290,7 +296,15 @@ class Fleet:
                     s.clock_drift = max((d1 - d0) / (t1 - t0), 0.0)
                 s.least_delay, s.least_since = lag, now
             rise = (CLOCK_DRIFT + s.clock_drift) * (boot - s.boot_time)
-            s.clock_offset = max(min(s.clock_offset + rise, lag), lag - s.max_late)
+            offset = s.clock_offset + rise
+            floor = lag - MAX_LATE
+            if lag - offset <= s.max_late:
+                s.slipping_since = None
+            elif s.slipping_since is None:
+                s.slipping_since = now
+            elif now - s.slipping_since >= SLIP_CONFIRM:  # its clock fell behind
+                floor = lag - s.max_late
+            s.clock_offset = max(min(offset, lag), floor)
         pos = s.position_filter.update(boot, pos, vel)
         s.local_pos, s.local_vel, s.boot_time = pos, vel, boot
         s.position_at = now

@@ -24,6 +24,7 @@ from gcs.fleet import (
     MAX_SPEED,
     MIN_LATE,
     REBOOT_JUMP,
+    SLIP_CONFIRM,
     Fleet,
     VehicleState,
 )
@@ -549,9 +550,11 @@ def test_an_answer_to_the_gcss_timesync_gives_the_round_trip() -> None:
 def test_a_sample_is_taken_to_be_no_older_than_the_way_back(answers: bool) -> None:
     """A vehicle whose own clock falls 0.4 s behind at once (a lockstep SITL held up, which
     lets the time go and runs on from there) while it answers the GCS's TIMESYNC within
-    0.02 s: the link cannot have held its samples longer than the way back, so they are
-    current, placed at most MIN_LATE before they arrive. Without an answer the same
-    samples are taken to be 0.4 s old (MAX_LATE bounds them), as a queue's backlog is."""
+    0.02 s: the link cannot have held its samples longer than the way back, so once they
+    have come that late for SLIP_CONFIRM s on end they are current, placed at most
+    MIN_LATE before they arrive. Without an answer the same samples are taken to be
+    about 0.4 s old (MAX_LATE bounds them), as a queue's backlog is. (A bunch delivered
+    at once stays placed where it was taken: tests/test_manager.py's leader stall.)"""
     fleet = Fleet(make_mission())
     fleet.handle(wire(gps_origin(REF), 2), now=0.0)
     state = fleet.vehicles[2]
@@ -568,12 +571,14 @@ def test_a_sample_is_taken_to_be_no_older_than_the_way_back(answers: bool) -> No
             fleet.handle(timesync(1, fleet.timesync(now - 0.02)), now=now)
         fleet.handle(wire(local_position(1000 + 50 * k, (0, 0, -3)), 2), now=now)
         ages.append(state.age(now))
+    assert ages[0] == pytest.approx(0.4, abs=0.01)  # at first a backlog, either way
+    confirmed = 1 + math.ceil(SLIP_CONFIRM / 0.05)
     if answers:
         assert state.max_late == pytest.approx(MIN_LATE)
-        assert max(ages) == pytest.approx(MIN_LATE, abs=1e-6)
+        assert max(ages[confirmed:]) <= MIN_LATE + 1e-9
     else:
         assert state.max_late == MAX_LATE
-        assert ages[0] == pytest.approx(0.4, abs=0.01)
+        assert min(ages[confirmed:]) > 0.3
 
 
 def test_reordered_and_duplicate_positions_are_ignored() -> None:
