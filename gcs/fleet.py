@@ -285,7 +285,7 @@ class Fleet:
         lag = now - boot
         if s.clock_offset is None:
             s.clock_offset = s.least_delay = lag
-            s.least_since, s.clock_drift = now, 0.0
+            s.least_since, s.clock_drift, s.slipping_since = now, 0.0, None
             s.leasts.clear()
         else:
             s.least_delay = min(s.least_delay, lag)

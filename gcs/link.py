@@ -28,8 +28,10 @@ import asyncio
 import contextlib
 import ipaddress
 import logging
+import math
 import os
 import socket
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
@@ -136,8 +138,9 @@ class Link:
                     "%s: on_message failed on %s from %d", self.name, msg.get_type(), sysid
                 )
 
-    def counters(self) -> dict[str, int]:
-        """The link's counters now (``stats``, JSON-ready)."""
+    def counters(self, max_age: float = 0.0) -> dict[str, int]:
+        """The link's counters (``stats``, JSON-ready); what the OS is asked for
+        (``os_dropped``) read again if older than ``max_age`` wall s."""
         return self.stats.as_dict()
 
     def _count_sent(self, frame: bytes) -> None:
@@ -171,6 +174,7 @@ class _DatagramLink(Link, asyncio.DatagramProtocol):
         self._decoder = self._decoder_for(stream=False)
         self.transport: asyncio.DatagramTransport | None = None
         self._inode: int | None = None  # its socket's, to find it in PROC_UDP
+        self._drops_read_at = -math.inf  # when os_dropped was last read, monotonic s
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -185,8 +189,11 @@ class _DatagramLink(Link, asyncio.DatagramProtocol):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
             self._inode = os.fstat(sock.fileno()).st_ino
 
-    def counters(self) -> dict[str, int]:
-        self.stats.os_dropped = max(self.stats.os_dropped, _os_drops(self._inode))
+    def counters(self, max_age: float = 0.0) -> dict[str, int]:
+        # reading PROC_UDP takes about 1 ms with 255 sockets in it: not at every web push
+        if time.monotonic() - self._drops_read_at >= max_age:
+            self.stats.os_dropped = max(self.stats.os_dropped, _os_drops(self._inode))
+            self._drops_read_at = time.monotonic()
         return super().counters()
 
     def error_received(self, exc: Exception) -> None:

@@ -204,7 +204,7 @@ async def run_live(
         await forwarder.open()
         if web is not None:
             view = WebView(
-                core, clock.now, lambda: {k.name: k.counters() for k in opened},
+                core, clock.now, lambda: {k.name: k.counters(max_age=1.0) for k in opened},
                 *web, token=web_token, tiles=web_tiles,
             )  # fmt: skip
             try:
