@@ -53,15 +53,19 @@ DRIFT_PERIOD = 5.0
 DRIFT_PERIODS = 4
 #: A sample is taken to be at most this much older than its arrival, s ...
 MAX_LATE = 0.5
-#: ... and, once the vehicle answers the GCS's TIMESYNC, its samples have come that much
-#: later than the longest of its last ROUND_TRIPS_KEPT round trips (the way back, which
-#: no sample beats; at least MIN_LATE: a loaded machine's scheduling) for SLIP_CONFIRM s
-#: of GCS time on end, at most that: its own clock has fallen behind (a lockstep SITL
-#: starved of CPU runs slow and lets the time go), and its samples are its world's now,
-#: not a queue's backlog. A bunch held up and delivered at once (a stall the once-a-second
+#: ... and, once the vehicle answers the GCS's TIMESYNC, its samples have come later than
+#: the longest round trip any mission vehicle took in the last ROUND_TRIP_WINDOW s (the
+#: way back, which no sample beats; at least MIN_LATE: a loaded machine's scheduling) for
+#: SLIP_CONFIRM s of GCS time on end, at most that: its own clock has fallen behind (a
+#: lockstep SITL starved of CPU runs slow and lets the time go), and its samples are its
+#: world's now, not a queue's backlog. The bound is the fleet's, not each vehicle's own:
+#: vehicles that share a clock (one simulator) then slip together and stay placed
+#: together, where each one's own round trips, scattered by the load, would place the
+#: leader and a follower a tenth of a second apart and misread the formation by that
+#: much of their speed. A bunch held up and delivered at once (a stall the once-a-second
 #: TIMESYNC did not see) comes within milliseconds, its newest sample on time, and stays
 #: placed where it was taken.
-ROUND_TRIPS_KEPT = 3
+ROUND_TRIP_WINDOW = 3
 MIN_LATE = 0.1
 SLIP_CONFIRM = 0.25
 #: The GCS's last TIMESYNC requests whose answers it takes (one a second: answers
@@ -93,10 +97,14 @@ class VehicleState:
     #: When the newest sample arrived, and when it was taken, on the GCS clock (s).
     position_at: float | None = None
     sample_at: float | None = None
+    #: How long the newest sample waited at the OS before the GCS read it, GCS s: a GCS
+    #: behind in its reading is late itself, and does not count that against the vehicle
+    #: (``fresh``), though it brings the sample forward by all of its age.
+    queued: float = 0.0
     #: GCS time minus vehicle time of its least delayed samples (their lower
     #: envelope, allowed to rise CLOCK_DRIFT s more than ``clock_drift`` per s of the
     #: vehicle's own time, so a bunch after a stall is placed where it was taken, and
-    #: never more than MAX_LATE below the newest sample's, or ``max_late`` once its
+    #: never more than MAX_LATE below the newest sample's, or the fleet's ``max_late`` once its
     #: clock is seen to have fallen behind), s.
     clock_offset: float | None = None
     #: How fast the vehicle's clock falls behind the GCS's, measured, s per s of the
@@ -141,11 +149,8 @@ class VehicleState:
     #: late as the way back, which the round trip bounds.
     round_trip: float | None = None
     round_trip_max: float = 0.0
-    #: Its last ROUND_TRIPS_KEPT round trips, s, and what they bound a sample's delay to
-    #: (MAX_LATE until one is answered), s.
-    round_trips: deque[float] = field(default_factory=lambda: deque(maxlen=ROUND_TRIPS_KEPT))
-    max_late: float = MAX_LATE
-    #: Since when (GCS s) its samples have come later than ``max_late`` allows; None: not.
+    #: Since when (GCS s) its samples have come later than the fleet's ``max_late``
+    #: allows; None: not.
     slipping_since: float | None = None
     #: The ts1 of the newest request answered (an older one's answer, overtaken, is old
     #: news), ns.
@@ -172,11 +177,11 @@ class VehicleState:
 
     def fresh(self, now: float, timeout: float) -> bool:
         """Whether its position is known in the common frame and was taken less than
-        ``timeout`` s ago."""
+        ``timeout`` s ago, less the time the GCS left it unread (``queued``)."""
         return (
             self.sample_at is not None
             and self.origin_offset is not None
-            and now - self.sample_at <= timeout
+            and now - self.sample_at - self.queued <= timeout
         )
 
     def age(self, now: float) -> float:
@@ -206,6 +211,11 @@ class Fleet:
         self.other_components: Counter[tuple[int, int]] = Counter()
         #: The GCS's last TIMESYNC requests (their ts1, ns of GCS time).
         self._timesyncs: deque[int] = deque(maxlen=TIMESYNCS_KEPT)
+        #: The longest round trip answered in each of the last ROUND_TRIP_WINDOW whole
+        #: seconds of GCS time: (second, s), and what they bound a current sample's delay
+        #: to (MAX_LATE until one is answered), s.
+        self._round_trips: deque[tuple[int, float]] = deque(maxlen=ROUND_TRIP_WINDOW)
+        self.max_late: float = MAX_LATE
 
     def timesync(self, now: float) -> int:
         """A TIMESYNC request's ts1 for GCS time ``now`` (s), kept to match answers."""
@@ -221,8 +231,10 @@ class Fleet:
     def followers(self) -> list[VehicleState]:
         return [self.vehicles[v.sysid] for v in self.mission.followers]
 
-    def handle(self, msg: Message, now: float) -> VehicleState | None:
-        """Take in one message heard at GCS time ``now``; returns the vehicle it updated, if any."""
+    def handle(self, msg: Message, now: float, heard: float | None = None) -> VehicleState | None:
+        """Take in one message read at GCS time ``now`` that arrived at ``heard`` (if
+        earlier: it waited at the OS while the GCS was busy; it is taken as heard then);
+        returns the vehicle it updated, if any."""
         sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
         state = self.vehicles.get(sysid)
         if state is None:
@@ -235,8 +247,12 @@ class Fleet:
         handler = _HANDLERS.get(kind)
         if handler is None:
             return state
-        if not handler(self, state, msg, now):
+        at = now if heard is None else min(heard, now)
+        updates = state.position_updates
+        if not handler(self, state, msg, at):
             state.rejected += 1
+        elif state.position_updates > updates:
+            state.queued = now - at
         return state
 
     # ---- message handlers: return False to reject -------------------------------
@@ -298,12 +314,13 @@ class Fleet:
             rise = (CLOCK_DRIFT + s.clock_drift) * (boot - s.boot_time)
             offset = s.clock_offset + rise
             floor = lag - MAX_LATE
-            if lag - offset <= s.max_late:
+            max_late = MAX_LATE if s.round_trip is None else self.max_late
+            if lag - offset <= max_late:
                 s.slipping_since = None
             elif s.slipping_since is None:
                 s.slipping_since = now
             elif now - s.slipping_since >= SLIP_CONFIRM:  # its clock fell behind
-                floor = lag - s.max_late
+                floor = lag - max_late
             s.clock_offset = max(min(offset, lag), floor)
         pos = s.position_filter.update(boot, pos, vel)
         s.local_pos, s.local_vel, s.boot_time = pos, vel, boot
@@ -330,8 +347,13 @@ class Fleet:
             s.answered = msg.ts1
             s.round_trip = now - msg.ts1 * 1e-9
             s.round_trip_max = max(s.round_trip_max, s.round_trip)
-            s.round_trips.append(s.round_trip)
-            s.max_late = min(MAX_LATE, max(MIN_LATE, max(s.round_trips)))
+            second = math.floor(now)
+            if self._round_trips and self._round_trips[-1][0] == second:
+                self._round_trips[-1] = (second, max(self._round_trips[-1][1], s.round_trip))
+            else:
+                self._round_trips.append((second, s.round_trip))
+            recent = [r for t, r in self._round_trips if t > second - ROUND_TRIP_WINDOW]
+            self.max_late = min(MAX_LATE, max(MIN_LATE, *recent))
         return True
 
     def _attitude(self, s: VehicleState, msg: Message, now: float) -> bool:

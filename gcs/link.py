@@ -31,12 +31,17 @@ import logging
 import math
 import os
 import socket
+import struct
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 from mission.connection import Connection, parse_connection
 from mission.wire import Counters, FrameDecoder, Message, Signing
+
+if sys.platform == "linux":
+    import fcntl
 
 log = logging.getLogger("gcs.link")
 
@@ -58,6 +63,10 @@ MAX_TX_BUFFER = 64 * 1024
 RECEIVE_BUFFER = 1024 * 1024
 #: Where Linux lists its UDP sockets, with the datagrams each dropped unread (buffer full).
 PROC_UDP = ("/proc/net/udp", "/proc/net/udp6")
+#: Linux's ioctl for the kernel's receive time of the datagram last read from a socket
+#: (a struct timespec of Unix time; the first call turns the stamping on).
+SIOCGSTAMPNS = 0x8907
+_TIMESPEC = struct.Struct("@ll")
 
 
 @dataclass
@@ -99,6 +108,11 @@ class Link:
         self.on_message = on_message
         self.stats = LinkStats()
         self.sysids: set[int] = set()  # vehicles heard on this link
+        #: Wall seconds the datagram being delivered waited at the OS before the GCS read
+        #: it (from its kernel receive time: UDP on Linux; 0 where the link cannot say).
+        #: A GCS busy with a control cycle leaves the rest of a burst queued: the
+        #: vehicles' samples are placed by when they arrived, not by when they were read.
+        self.waited = 0.0
         #: MAVLink 2 signing: only correctly signed, new frames are handed on
         self.signing = signing
 
@@ -175,6 +189,7 @@ class _DatagramLink(Link, asyncio.DatagramProtocol):
         self.transport: asyncio.DatagramTransport | None = None
         self._inode: int | None = None  # its socket's, to find it in PROC_UDP
         self._drops_read_at = -math.inf  # when os_dropped was last read, monotonic s
+        self._fd: int | None = None  # its socket's, for the receive times (Linux only)
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -188,6 +203,21 @@ class _DatagramLink(Link, asyncio.DatagramProtocol):
             with contextlib.suppress(OSError):  # a system that will not: its default
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
             self._inode = os.fstat(sock.fileno()).st_ino
+            if sys.platform == "linux":
+                self._fd = sock.fileno()
+                with contextlib.suppress(OSError):  # ENOENT: nothing read yet, now stamped
+                    fcntl.ioctl(self._fd, SIOCGSTAMPNS, bytes(_TIMESPEC.size))
+
+    def _stamp(self) -> None:
+        """Set ``waited`` for the datagram just read."""
+        if self._fd is None:
+            return
+        try:
+            sec, nsec = _TIMESPEC.unpack(fcntl.ioctl(self._fd, SIOCGSTAMPNS, bytes(_TIMESPEC.size)))
+        except OSError:
+            self.waited = 0.0
+            return
+        self.waited = max(0.0, time.time() - (sec + nsec * 1e-9))
 
     def counters(self, max_age: float = 0.0) -> dict[str, int]:
         # reading PROC_UDP takes about 1 ms with 255 sockets in it: not at every web push
@@ -224,6 +254,7 @@ class UdpInLink(_DatagramLink):
             self.connection = replace(self.connection, port=self.local_address[1])
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self._stamp()
         addr = addr[:2]
 
         def accept(sysid: int) -> bool:
@@ -318,6 +349,7 @@ class UdpOutLink(_DatagramLink):
         await loop.create_datagram_endpoint(lambda: self, local_addr=local, family=family)
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self._stamp()
         self._deliver(self._decoder, data, lambda sysid: True)
 
     def send(self, sysid: int, frame: bytes) -> bool:

@@ -403,14 +403,17 @@ class Manager:
         return s.custom_mode == self._dialect(s).guided
 
     # ---- input -------------------------------------------------------------------
-    def on_message(self, msg: Message, now: float) -> list[Outgoing]:
-        """Take in a decoded message heard at ``now``; returns what to send in response."""
+    def on_message(self, msg: Message, now: float, heard: float | None = None) -> list[Outgoing]:
+        """Take in a decoded message read at ``now`` that arrived at ``heard`` (if earlier:
+        it waited in the OS's queue while the GCS was busy; the fleet takes it as heard
+        then, so a burst read after a control cycle is placed as it came); returns what
+        to send in response."""
         if self._start is None:
             self._start = now
             self.phase_since = now
         leader = self.fleet.leader
         before = leader.position_updates
-        state = self.fleet.handle(msg, now)
+        state = self.fleet.handle(msg, now, heard)
         if state is None:
             return []
         if msg.get_type() == "COMMAND_ACK":

@@ -217,7 +217,9 @@ def replay_offline(
                         station.tick(now)
                         ticked = True
                     continue
-                station.receive(msg, frame, now)
+                # a live GCS records each frame as it arrived (Link.waited): one read
+                # after a control cycle may be stamped before the frames sent in it
+                station.receive(msg, frame, current, heard=now)
         if not ticked:
             station.tick(current)
     finally:

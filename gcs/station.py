@@ -67,13 +67,17 @@ class GroundStation:
     def done(self) -> bool:
         return self.manager.phase in (Phase.DONE, Phase.FAILED)
 
-    def receive(self, msg: Message, frame: bytes, now: float) -> list[tuple[int, bytes]]:
-        """A frame heard at GCS time ``now``; returns (sysid, frame) to send."""
+    def receive(
+        self, msg: Message, frame: bytes, now: float, heard: float | None = None
+    ) -> list[tuple[int, bytes]]:
+        """A frame read at GCS time ``now`` that arrived at ``heard`` (if earlier: it waited
+        in the OS's queue, and is recorded as heard then, so the tlog says when each
+        datagram came); returns (sysid, frame) to send."""
         started = time.perf_counter()
         if self.recorder is not None and self.record_received:
-            self.recorder.write(frame, now)
+            self.recorder.write(frame, now if heard is None else min(heard, now))
         cycles = self.manager.cycles
-        out = self._encode(self.manager.on_message(msg, now), now)
+        out = self._encode(self.manager.on_message(msg, now, heard), now)
         if self.manager.cycles > cycles:
             if self.csv is not None:
                 self.csv.write(self.manager.cycle)
@@ -190,7 +194,8 @@ async def run_live(
 
     def on_message(link: Link, msg: Message, frame: bytes) -> None:
         routes.setdefault(msg.get_srcSystem(), link)
-        send(core.receive(msg, frame, clock.now()))
+        now = clock.now()
+        send(core.receive(msg, frame, now, heard=now - link.waited * clock.speedup))
         if forward:
             forwarder.relay(msg, frame)
 

@@ -574,11 +574,51 @@ def test_a_sample_is_taken_to_be_no_older_than_the_way_back(answers: bool) -> No
     assert ages[0] == pytest.approx(0.4, abs=0.01)  # at first a backlog, either way
     confirmed = 1 + math.ceil(SLIP_CONFIRM / 0.05)
     if answers:
-        assert state.max_late == pytest.approx(MIN_LATE)
+        assert fleet.max_late == pytest.approx(MIN_LATE)
         assert max(ages[confirmed:]) <= MIN_LATE + 1e-9
     else:
-        assert state.max_late == MAX_LATE
+        assert fleet.max_late == MAX_LATE
         assert min(ages[confirmed:]) > 0.3
+
+
+def test_vehicles_that_slip_together_stay_placed_together() -> None:
+    """A leader and a follower on one clock (one simulator) that falls 0.4 s behind at
+    once, under a load that scatters their TIMESYNC answers: the leader's come back in
+    0.02 s, the follower's in 0.3 s. Once the slip is confirmed both are taken to be the
+    same age (the fleet's longest recent round trip), so the picture of the formation
+    stays whole: placed by their own round trips, the two would sit 0.2 s apart and a
+    2 m/s formation would be misread by 0.4 m. Three seconds after the slow answers the
+    bound is back to MIN_LATE."""
+    fleet = Fleet(make_mission())
+    for sysid in (1, 2):
+        fleet.handle(wire(gps_origin(REF), sysid), now=0.0)
+    leader, follower = fleet.vehicles[1], fleet.vehicles[2]
+
+    def step(k: int, now: float) -> None:
+        if k % 20 == 0:
+            fleet.handle(timesync(1, fleet.timesync(now - 0.02), sysid=1), now=now)
+            fleet.handle(timesync(1, fleet.timesync(now - 0.3), sysid=2), now=now)
+        for sysid in (1, 2):
+            fleet.handle(wire(local_position(1000 + 50 * k, (0, 0, -3)), sysid), now=now)
+
+    for k in range(100):  # 5 s at 20 Hz, 10 ms in transit
+        step(k, 10.01 + 0.05 * k)
+    assert fleet.max_late == pytest.approx(0.3)
+    ages = []
+    for k in range(100, 120):  # their clock 0.4 s behind from here on
+        now = 10.41 + 0.05 * k
+        step(k, now)
+        ages.append((leader.age(now), follower.age(now)))
+    confirmed = 1 + math.ceil(SLIP_CONFIRM / 0.05)
+    for mine, theirs in ages[confirmed:]:
+        assert mine == pytest.approx(theirs, abs=1e-9)
+        assert mine <= 0.3 + 1e-9
+    for k in range(120, 200):  # the follower's answers quick again
+        now = 10.41 + 0.05 * k
+        if k % 20 == 0:
+            for sysid in (1, 2):
+                fleet.handle(timesync(1, fleet.timesync(now - 0.02), sysid=sysid), now=now)
+    assert fleet.max_late == pytest.approx(MIN_LATE)
 
 
 def test_reordered_and_duplicate_positions_are_ignored() -> None:

@@ -13,6 +13,8 @@ import asyncio
 import contextlib
 import os
 import socket
+import sys
+import time
 import tty
 from collections.abc import Awaitable, Callable
 
@@ -394,6 +396,47 @@ def test_udpin_holds_a_burst_and_counts_what_the_os_dropped_unread() -> None:
         await until(lambda: inbox.count(8) == sent - dropped, "every datagram kept")
         assert link.counters()["os_dropped"] == dropped
         link.close()
+
+    run(body, timeout=30.0)
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="Linux's SIOCGSTAMPNS")
+@pytest.mark.parametrize("kind", ["udpin", "udpout"])
+def test_a_udp_link_says_how_long_a_datagram_waited_unread(kind: str) -> None:
+    """A burst that arrives while the GCS is busy (a control cycle) waits at the OS; the
+    link hands each datagram on with ``waited``, the wall seconds between its kernel
+    receive time and its reading, so its vehicle's sample is placed as it came, not as
+    late as it was read. One read at once has waited next to nothing."""
+
+    async def body() -> None:
+        waits: list[float] = []
+
+        def on_message(link: Link, msg: Message, frame: bytes) -> None:
+            waits.append(link.waited)
+
+        if kind == "udpin":
+            link = make_link(f"udpin:{LOOPBACK}:0", on_message)
+            await link.open()
+            address = link.local_address
+        else:
+            vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            vehicle.bind((LOOPBACK, 0))
+            link = make_link(f"udpout:{LOOPBACK}:{vehicle.getsockname()[1]}", on_message)
+            await link.open()
+            address = link.local_address
+        raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        raw.sendto(heartbeat(8), address)
+        await until(lambda: len(waits) == 1, "the first datagram")
+        for _ in range(3):  # the loop busy 0.3 s while these arrive
+            raw.sendto(heartbeat(8), address)
+        time.sleep(0.3)
+        await until(lambda: len(waits) == 4, "the burst")
+        raw.close()
+        link.close()
+        if kind == "udpout":
+            vehicle.close()
+        assert waits[0] < 0.05
+        assert all(0.28 <= w < 1.0 for w in waits[1:]), waits
 
     run(body, timeout=30.0)
 

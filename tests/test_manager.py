@@ -698,3 +698,33 @@ def test_a_follower_that_reboots_in_flight_is_brought_up_again_and_rejoins(flavo
     assert max(np.nanmax(r["errors"][others]) for r in down) < 0.3
     end = rec.between(40.0, 45.0)
     assert end and all(r["errors"][1] < 0.3 for r in end)  # follower2 back in its slot
+
+
+def test_a_message_is_taken_as_heard_when_it_arrived_not_when_it_was_read() -> None:
+    """A sample read at ``now`` that arrived earlier (it waited at the OS while the GCS ran
+    a control cycle: the link's kernel receive time) is placed by its arrival; a ``heard``
+    after ``now`` (clocks that disagree) is taken as ``now``."""
+    m = Manager(PAPER)
+    pos = mavlink.MAVLink_local_position_ned_message(5_000, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0)
+    pos._header = mavlink.MAVLink_header(0, srcSystem=2, srcComponent=1)
+    m.on_message(pos, 10.0, heard=9.97)
+    s = m.fleet.vehicles[2]
+    assert s.position_at == pytest.approx(9.97)
+    assert s.sample_at == pytest.approx(9.97)
+    later = mavlink.MAVLink_local_position_ned_message(5_050, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0)
+    later._header = mavlink.MAVLink_header(0, srcSystem=2, srcComponent=1)
+    m.on_message(later, 10.05, heard=10.2)
+    assert s.position_at == pytest.approx(10.05)
+    assert s.queued == 0.0
+    # read 0.6 s after it came (the GCS starved): its sample is 0.6 s old, and brought
+    # forward by that much, but the vehicle is not stale for the GCS's own lateness
+    third = mavlink.MAVLink_local_position_ned_message(5_100, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0)
+    third._header = mavlink.MAVLink_header(0, srcSystem=2, srcComponent=1)
+    m.on_message(third, 10.7, heard=10.1)
+    assert s.queued == pytest.approx(0.6)
+    assert s.age(10.7) == pytest.approx(0.6, abs=0.03)  # (the lower envelope's placing)
+    stale = m.gcs.stale_timeout
+    s.origin_offset = np.zeros(3)
+    until = s.sample_at + 0.6 + stale
+    assert s.fresh(10.7, stale) and s.fresh(until - 1e-6, stale)
+    assert not s.fresh(until + 1e-6, stale)
