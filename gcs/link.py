@@ -67,6 +67,10 @@ PROC_UDP = ("/proc/net/udp", "/proc/net/udp6")
 #: (a struct timespec of Unix time; the first call turns the stamping on).
 SIOCGSTAMPNS = 0x8907
 _TIMESPEC = struct.Struct("@ll")
+#: A datagram that seems to have waited longer than this, wall s, was stamped before a
+#: step of the wall clock (RECEIVE_BUFFER holds about 1000 datagrams: two seconds of five
+#: vehicles, a tenth of one of 254): taken as read at once.
+MAX_WAIT = 5.0
 
 
 @dataclass
@@ -217,7 +221,8 @@ class _DatagramLink(Link, asyncio.DatagramProtocol):
         except OSError:
             self.waited = 0.0
             return
-        self.waited = max(0.0, time.time() - (sec + nsec * 1e-9))
+        waited = time.time() - (sec + nsec * 1e-9)
+        self.waited = waited if 0.0 < waited <= MAX_WAIT else 0.0
 
     def counters(self, max_age: float = 0.0) -> dict[str, int]:
         # reading PROC_UDP takes about 1 ms with 255 sockets in it: not at every web push
