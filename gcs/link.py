@@ -20,6 +20,9 @@ Every link decodes with mission.wire's FrameDecoder, so garbage is dropped
 and counted per link, never fatal. Received messages go to one callback,
 ``on_message(link, message, frame)``; an exception raised by the callback is
 logged and counted (``stats.callback_errors``), never allowed to stop the link.
+A UDP link says how long the datagram being delivered waited at the OS
+(``waited``, from its kernel receive time on Linux), so the GCS takes it as
+heard when it came, not when a busy GCS got round to reading it.
 """
 
 from __future__ import annotations
