@@ -25,6 +25,10 @@ class WallClock:
         """GCS time, s."""
         return (time.monotonic() - self._t0) * self.speedup
 
+    def at(self, monotonic: float) -> float:
+        """GCS time of the instant ``monotonic`` (``time.monotonic()``, s)."""
+        return (monotonic - self._t0) * self.speedup
+
     def wall_delay(self, gcs_seconds: float) -> float:
         """Wall seconds that ``gcs_seconds`` of GCS time take."""
         return gcs_seconds / self.speedup

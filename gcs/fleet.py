@@ -62,9 +62,10 @@ MAX_LATE = 0.5
 #: vehicles that share a clock (one simulator) then slip together and stay placed
 #: together, where each one's own round trips, scattered by the load, would place the
 #: leader and a follower a tenth of a second apart and misread the formation by that
-#: much of their speed. A bunch held up and delivered at once (a stall the once-a-second
-#: TIMESYNC did not see) comes within milliseconds, its newest sample on time, and stays
-#: placed where it was taken.
+#: much of their speed. Vehicles on links of their own (radios) are then all bounded by
+#: the slowest one's way back: the cautious side. A bunch held up and delivered at once
+#: (a stall the once-a-second TIMESYNC did not see) comes within milliseconds, its newest
+#: sample on time, and stays placed where it was taken.
 ROUND_TRIP_WINDOW = 3
 MIN_LATE = 0.1
 SLIP_CONFIRM = 0.25
@@ -99,7 +100,8 @@ class VehicleState:
     sample_at: float | None = None
     #: How long the newest sample waited at the OS before the GCS read it, GCS s: a GCS
     #: behind in its reading is late itself, and does not count that against the vehicle
-    #: (``fresh``), though it brings the sample forward by all of its age.
+    #: (``fresh``: up to the staleness timeout again; further behind, it holds), though it
+    #: brings the sample forward by all of its age.
     queued: float = 0.0
     #: GCS time minus vehicle time of its least delayed samples (their lower
     #: envelope, allowed to rise CLOCK_DRIFT s more than ``clock_drift`` per s of the
@@ -177,12 +179,19 @@ class VehicleState:
 
     def fresh(self, now: float, timeout: float) -> bool:
         """Whether its position is known in the common frame and was taken less than
-        ``timeout`` s ago, less the time the GCS left it unread (``queued``)."""
+        ``timeout`` s ago, less the time the GCS left it unread (``queued``, at most
+        ``timeout``: a GCS that far behind holds its followers)."""
         return (
             self.sample_at is not None
             and self.origin_offset is not None
-            and now - self.sample_at - self.queued <= timeout
+            and now - self.sample_at - min(self.queued, timeout) <= timeout
         )
+
+    def stale_at(self, timeout: float) -> float | None:
+        """When it goes (went) stale if nothing newer comes, GCS s (None: no sample)."""
+        if self.sample_at is None:
+            return None
+        return self.sample_at + min(self.queued, timeout) + timeout
 
     def age(self, now: float) -> float:
         """How long ago its newest position sample was taken, s (0 if none)."""
@@ -348,6 +357,8 @@ class Fleet:
             s.round_trip = now - msg.ts1 * 1e-9
             s.round_trip_max = max(s.round_trip_max, s.round_trip)
             second = math.floor(now)
+            if self._round_trips:  # answers heard on two links may come out of order
+                second = max(second, self._round_trips[-1][0])
             if self._round_trips and self._round_trips[-1][0] == second:
                 self._round_trips[-1] = (second, max(self._round_trips[-1][1], s.round_trip))
             else:

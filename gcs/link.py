@@ -20,15 +20,16 @@ Every link decodes with mission.wire's FrameDecoder, so garbage is dropped
 and counted per link, never fatal. Received messages go to one callback,
 ``on_message(link, message, frame)``; an exception raised by the callback is
 logged and counted (``stats.callback_errors``), never allowed to stop the link.
-A UDP link says how long the datagram being delivered waited at the OS
-(``waited``, from its kernel receive time on Linux), so the GCS takes it as
-heard when it came, not when a busy GCS got round to reading it.
+A UDP link says when the datagram being delivered arrived (``arrived``, from
+its kernel receive time on Linux), so the GCS takes it as heard when it came,
+not when a busy GCS got round to reading it.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import ipaddress
 import logging
 import math
@@ -70,9 +71,10 @@ PROC_UDP = ("/proc/net/udp", "/proc/net/udp6")
 #: (a struct timespec of Unix time; the first call turns the stamping on).
 SIOCGSTAMPNS = 0x8907
 _TIMESPEC = struct.Struct("@ll")
-#: A datagram that seems to have waited longer than this, wall s, was stamped before a
-#: step of the wall clock (RECEIVE_BUFFER holds about 1000 datagrams: two seconds of five
-#: vehicles, a tenth of one of 254): taken as read at once.
+#: A datagram is taken to have waited at most this long unread, wall s (RECEIVE_BUFFER holds
+#: about 1000 datagrams: two seconds of five vehicles, a tenth of one of 254); a longer wait
+#: is a step of the wall clock between its stamp and its reading, or a GCS stalled so long
+#: that its vehicles are stale either way.
 MAX_WAIT = 5.0
 
 
@@ -115,11 +117,12 @@ class Link:
         self.on_message = on_message
         self.stats = LinkStats()
         self.sysids: set[int] = set()  # vehicles heard on this link
-        #: Wall seconds the datagram being delivered waited at the OS before the GCS read
-        #: it (from its kernel receive time: UDP on Linux; 0 where the link cannot say).
-        #: A GCS busy with a control cycle leaves the rest of a burst queued: the
-        #: vehicles' samples are placed by when they arrived, not by when they were read.
-        self.waited = 0.0
+        #: When the datagram being delivered arrived, monotonic s (``time.monotonic``), from
+        #: its kernel receive time (UDP on Linux); None where the link cannot say (taken
+        #: as heard when read). A GCS busy with a control cycle leaves the rest of a burst
+        #: queued: the vehicles' samples are placed by when they arrived, not by when they
+        #: were read. One datagram's frames all arrived at once.
+        self.arrived: float | None = None
         #: MAVLink 2 signing: only correctly signed, new frames are handed on
         self.signing = signing
 
@@ -212,20 +215,23 @@ class _DatagramLink(Link, asyncio.DatagramProtocol):
             self._inode = os.fstat(sock.fileno()).st_ino
             if sys.platform == "linux":
                 self._fd = sock.fileno()
-                with contextlib.suppress(OSError):  # ENOENT: nothing read yet, now stamped
+                try:  # the first call turns the stamping on (ENOENT: nothing read yet)
                     fcntl.ioctl(self._fd, SIOCGSTAMPNS, bytes(_TIMESPEC.size))
+                except OSError as err:
+                    if err.errno != errno.ENOENT:  # a kernel without it (gVisor, WSL1)
+                        self._fd = None
 
     def _stamp(self) -> None:
-        """Set ``waited`` for the datagram just read."""
+        """Set ``arrived`` for the datagram just read."""
         if self._fd is None:
             return
         try:
             sec, nsec = _TIMESPEC.unpack(fcntl.ioctl(self._fd, SIOCGSTAMPNS, bytes(_TIMESPEC.size)))
         except OSError:
-            self.waited = 0.0
+            self.arrived = None
             return
-        waited = time.time() - (sec + nsec * 1e-9)
-        self.waited = waited if 0.0 < waited <= MAX_WAIT else 0.0
+        waited = min(max(time.time() - (sec + nsec * 1e-9), 0.0), MAX_WAIT)
+        self.arrived = time.monotonic() - waited
 
     def counters(self, max_age: float = 0.0) -> dict[str, int]:
         # reading PROC_UDP takes about 1 ms with 255 sockets in it: not at every web push

@@ -41,7 +41,9 @@ and sends every follower its setpoint; the supervisor drives a scripted
 leader at ``gcs.rate``. Failsafes: a leader out of hand — stale (no update
 for ``gcs.stale_timeout``), late (its answer to the TIMESYNC the GCS sends
 every second back after more than ``gcs.max_round_trip``: its telemetry is as
-late), disarmed, or (one the GCS flies) out of its guided mode — makes
+late; back means at the GCS's socket, so a GCS slow to read is not counted: its own
+lateness, up to ``gcs.stale_timeout``, is not held against the vehicles),
+disarmed, or (one the GCS flies) out of its guided mode — makes
 followers hold (zero velocity) until it is back, when the law restarts; the
 law restarts too when the leader's time goes back (a reboot); a cycle that
 fails holds the followers; a setpoint is re-sent between slow leader samples
@@ -540,7 +542,7 @@ class Manager:
             if not unseen[i]:
                 task.unseen_since = None
             elif task.unseen_since is None:  # unseen from when it went stale or was found late
-                stale_at = now if ok or f.sample_at is None else f.sample_at + stale
+                stale_at = now if ok or f.sample_at is None else f.stale_at(stale)
                 task.unseen_since = min(stale_at, task.late_since if late else now)
             # its slot's motion for less than follower_coast of the time it has been unseen
             coasting[i] = (

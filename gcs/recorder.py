@@ -2,7 +2,7 @@
 
 ``Recorder`` writes a standard .tlog: each record is the time as 8 bytes of
 big-endian microseconds since the Unix epoch (a received frame's: when it
-arrived, Link.waited; a sent one's: when it was sent), then the raw MAVLink frame
+arrived, Link.arrived; a sent one's: when it was sent), then the raw MAVLink frame
 unchanged; pymavlink's ``mavutil``, ``mavlogdump.py`` and MAVExplorer read
 it. It is flushed at least once a second of GCS time and on close, so a crash
 loses at most the last second.

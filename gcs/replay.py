@@ -217,8 +217,8 @@ def replay_offline(
                         station.tick(now)
                         ticked = True
                     continue
-                # a live GCS records each frame as it arrived (Link.waited): one read
-                # after a control cycle may be stamped before the frames sent in it
+                # a live GCS records each frame as it arrived (Link.arrived): one read
+                # after a control cycle is stamped before the frames sent in it
                 station.receive(msg, frame, current, heard=now)
         if not ticked:
             station.tick(current)

@@ -75,7 +75,7 @@ class GroundStation:
         datagram came); returns (sysid, frame) to send."""
         started = time.perf_counter()
         if self.recorder is not None and self.record_received:
-            self.recorder.write(frame, now if heard is None else min(heard, now))
+            self.recorder.write(frame, now if heard is None else heard)
         cycles = self.manager.cycles
         out = self._encode(self.manager.on_message(msg, now, heard), now)
         if self.manager.cycles > cycles:
@@ -194,8 +194,8 @@ async def run_live(
 
     def on_message(link: Link, msg: Message, frame: bytes) -> None:
         routes.setdefault(msg.get_srcSystem(), link)
-        now = clock.now()
-        send(core.receive(msg, frame, now, heard=now - link.waited * clock.speedup))
+        arrived = link.arrived
+        send(core.receive(msg, frame, clock.now(), None if arrived is None else clock.at(arrived)))
         if forward:
             forwarder.relay(msg, frame)
 

@@ -704,3 +704,16 @@ def test_spoofed_heartbeats_are_rejected_and_counted():
     s = fleet.vehicles[1]
     assert s.armed and s.custom_mode == 4 and s.flavour == "ardupilot"
     assert s.suspect_heartbeats == 2 and s.rejected == 2
+
+
+def test_the_fleets_round_trip_bound_holds_its_window_when_answers_come_out_of_order() -> None:
+    """Answers heard on two links may come a little out of order: one stamped in an
+    earlier second than the last counts in the newest second, so it pushes no slower
+    answer of the last ROUND_TRIP_WINDOW seconds out of the bound."""
+    fleet = Fleet(make_mission())
+    answers = [(11.2, 0.3, 2), (12.1, 0.02, 3), (11.95, 0.02, 2), (12.4, 0.02, 3)]
+    for now, trip, sysid in answers:
+        fleet.handle(timesync(1, fleet.timesync(now - trip), sysid=sysid), now=now)
+    assert fleet.max_late == pytest.approx(0.3)
+    fleet.handle(timesync(1, fleet.timesync(14.98), sysid=2), now=15.0)
+    assert fleet.max_late == pytest.approx(MIN_LATE)  # 11's answer out of the window

@@ -402,41 +402,50 @@ def test_udpin_holds_a_burst_and_counts_what_the_os_dropped_unread() -> None:
 
 @pytest.mark.skipif(sys.platform != "linux", reason="Linux's SIOCGSTAMPNS")
 @pytest.mark.parametrize("kind", ["udpin", "udpout"])
-def test_a_udp_link_says_how_long_a_datagram_waited_unread(kind: str) -> None:
+def test_a_udp_link_says_when_a_datagram_arrived(kind: str) -> None:
     """A burst that arrives while the GCS is busy (a control cycle) waits at the OS; the
-    link hands each datagram on with ``waited``, the wall seconds between its kernel
-    receive time and its reading, so its vehicle's sample is placed as it came, not as
-    late as it was read. One read at once has waited next to nothing."""
+    link hands each datagram on with ``arrived``, its kernel receive time on the monotonic
+    clock, so its vehicle's sample is placed as it came, not as late as it was read (the
+    very first datagram too: the stamping is on from the start). One read at once arrived
+    just before; a wait past MAX_WAIT (a step of the wall clock) counts as MAX_WAIT."""
 
     async def body() -> None:
-        waits: list[float] = []
+        seen: list[tuple[float, float]] = []  # (arrived, read), monotonic s
 
         def on_message(link: Link, msg: Message, frame: bytes) -> None:
-            waits.append(link.waited)
+            seen.append((link.arrived, time.monotonic()))
 
-        if kind == "udpin":
-            link = make_link(f"udpin:{LOOPBACK}:0", on_message)
-            await link.open()
-            address = link.local_address
-        else:
-            vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            vehicle.bind((LOOPBACK, 0))
-            link = make_link(f"udpout:{LOOPBACK}:{vehicle.getsockname()[1]}", on_message)
-            await link.open()
-            address = link.local_address
-        raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        raw.sendto(heartbeat(8), address)
-        await until(lambda: len(waits) == 1, "the first datagram")
+        vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        vehicle.bind((LOOPBACK, 0))
+        name = (
+            f"udpin:{LOOPBACK}:0"
+            if kind == "udpin"
+            else f"udpout:{LOOPBACK}:{vehicle.getsockname()[1]}"
+        )
+        link = make_link(name, on_message)
+        await link.open()
+        sent = time.monotonic()
         for _ in range(3):  # the loop busy 0.3 s while these arrive
-            raw.sendto(heartbeat(8), address)
+            vehicle.sendto(heartbeat(8), link.local_address)
         time.sleep(0.3)
-        await until(lambda: len(waits) == 4, "the burst")
-        raw.close()
+        await until(lambda: len(seen) == 3, "the burst")
+        for arrived, read in seen:
+            assert sent <= arrived <= sent + 0.1 and read - arrived >= 0.28, seen
+        vehicle.sendto(heartbeat(8), link.local_address)
+        await until(lambda: len(seen) == 4, "one more")
+        arrived, read = seen[3]
+        assert 0.0 <= read - arrived < 0.2
+        real = time.time
+        link_mod.time.time = lambda: real() + 3600.0  # the wall clock stepped an hour on
+        try:
+            vehicle.sendto(heartbeat(8), link.local_address)
+            await until(lambda: len(seen) == 5, "after the step")
+        finally:
+            link_mod.time.time = real
+        arrived, read = seen[4]
+        assert read - arrived == pytest.approx(link_mod.MAX_WAIT, abs=0.2)
+        vehicle.close()
         link.close()
-        if kind == "udpout":
-            vehicle.close()
-        assert waits[0] < 0.05
-        assert all(0.28 <= w < 1.0 for w in waits[1:]), waits
 
     run(body, timeout=30.0)
 

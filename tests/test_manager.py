@@ -716,15 +716,22 @@ def test_a_message_is_taken_as_heard_when_it_arrived_not_when_it_was_read() -> N
     m.on_message(later, 10.05, heard=10.2)
     assert s.position_at == pytest.approx(10.05)
     assert s.queued == 0.0
-    # read 0.6 s after it came (the GCS starved): its sample is 0.6 s old, and brought
+    # read 0.3 s after it came (the GCS starved): its sample is 0.3 s old, and brought
     # forward by that much, but the vehicle is not stale for the GCS's own lateness
-    third = mavlink.MAVLink_local_position_ned_message(5_100, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0)
-    third._header = mavlink.MAVLink_header(0, srcSystem=2, srcComponent=1)
-    m.on_message(third, 10.7, heard=10.1)
-    assert s.queued == pytest.approx(0.6)
-    assert s.age(10.7) == pytest.approx(0.6, abs=0.03)  # (the lower envelope's placing)
     stale = m.gcs.stale_timeout
     s.origin_offset = np.zeros(3)
-    until = s.sample_at + 0.6 + stale
-    assert s.fresh(10.7, stale) and s.fresh(until - 1e-6, stale)
-    assert not s.fresh(until + 1e-6, stale)
+    for k, (late, forgiven) in enumerate(((0.3, 0.3), (2.0, stale))):
+        heard = 10.1 + 3.0 * k  # on time: 5 s after it was taken, as the others
+        now = heard + late
+        msg = mavlink.MAVLink_local_position_ned_message(
+            5_100 + 3_000 * k, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0
+        )
+        msg._header = mavlink.MAVLink_header(0, srcSystem=2, srcComponent=1)
+        m.on_message(msg, now, heard=heard)
+        assert s.queued == pytest.approx(late)
+        assert s.age(now) == pytest.approx(late, abs=0.03)  # (the lower envelope's placing)
+        # ... up to the staleness timeout: a GCS further behind holds its followers
+        until = s.sample_at + forgiven + stale
+        assert s.stale_at(stale) == pytest.approx(until)
+        assert s.fresh(until - 1e-6, stale) and not s.fresh(until + 1e-6, stale)
+        assert s.fresh(now, stale) == (late - forgiven <= stale)
