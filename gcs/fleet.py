@@ -181,11 +181,8 @@ class VehicleState:
         """Whether its position is known in the common frame and was taken less than
         ``timeout`` s ago, less the time the GCS left it unread (``queued``, at most
         ``timeout``: a GCS that far behind holds its followers)."""
-        return (
-            self.sample_at is not None
-            and self.origin_offset is not None
-            and now - self.sample_at - min(self.queued, timeout) <= timeout
-        )
+        until = self.stale_at(timeout)
+        return until is not None and self.origin_offset is not None and now <= until
 
     def stale_at(self, timeout: float) -> float | None:
         """When it goes (went) stale if nothing newer comes, GCS s (None: no sample)."""

@@ -71,6 +71,7 @@ PROC_UDP = ("/proc/net/udp", "/proc/net/udp6")
 #: (a struct timespec of Unix time; the first call turns the stamping on).
 SIOCGSTAMPNS = 0x8907
 _TIMESPEC = struct.Struct("@ll")
+_NO_TIMESPEC = bytes(_TIMESPEC.size)  # the ioctl's buffer, filled in its answer
 #: A datagram is taken to have waited at most this long unread, wall s (RECEIVE_BUFFER holds
 #: about 1000 datagrams: two seconds of five vehicles, a tenth of one of 254); a longer wait
 #: is a step of the wall clock between its stamp and its reading, or a GCS stalled so long
@@ -216,7 +217,7 @@ class _DatagramLink(Link, asyncio.DatagramProtocol):
             if sys.platform == "linux":
                 self._fd = sock.fileno()
                 try:  # the first call turns the stamping on (ENOENT: nothing read yet)
-                    fcntl.ioctl(self._fd, SIOCGSTAMPNS, bytes(_TIMESPEC.size))
+                    fcntl.ioctl(self._fd, SIOCGSTAMPNS, _NO_TIMESPEC)
                 except OSError as err:
                     if err.errno != errno.ENOENT:  # a kernel without it (gVisor, WSL1)
                         self._fd = None
@@ -226,7 +227,7 @@ class _DatagramLink(Link, asyncio.DatagramProtocol):
         if self._fd is None:
             return
         try:
-            sec, nsec = _TIMESPEC.unpack(fcntl.ioctl(self._fd, SIOCGSTAMPNS, bytes(_TIMESPEC.size)))
+            sec, nsec = _TIMESPEC.unpack(fcntl.ioctl(self._fd, SIOCGSTAMPNS, _NO_TIMESPEC))
         except OSError:
             self.arrived = None
             return
